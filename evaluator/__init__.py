@@ -1,0 +1,1 @@
+"""The evaluator: labels grasp candidates from their metrics."""

@@ -1,0 +1,29 @@
+"""The on-disk GMD dataset format: conventions, Arrow schemas, shard writer and reader.
+
+This subpackage imports nothing else of ours, so a trainer's environment needs only it.
+"""
+
+from gmd.schema.conventions import (
+    grasp_corners,
+    project_grasps,
+    project_points,
+    wrap_angle,
+)
+from gmd.schema.metrics import METRIC_GROUPS, METRIC_NAMES
+from gmd.schema.reader import Dataset, ImageRecord, open_dataset
+from gmd.schema.tables import GRASPS_SCHEMA, OBJECTS_SCHEMA, SCHEMA_VERSION
+
+__all__ = [
+    "GRASPS_SCHEMA",
+    "METRIC_GROUPS",
+    "METRIC_NAMES",
+    "OBJECTS_SCHEMA",
+    "SCHEMA_VERSION",
+    "Dataset",
+    "ImageRecord",
+    "grasp_corners",
+    "open_dataset",
+    "project_grasps",
+    "project_points",
+    "wrap_angle",
+]

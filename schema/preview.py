@@ -1,0 +1,88 @@
+"""Draw a dataset image with its grasps as rectangles: positives green, negatives red."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from gmd.schema.conventions import grasp_corners
+from gmd.schema.reader import ImageRecord, open_dataset
+
+POSITIVE = (40, 200, 60)
+NEGATIVE = (220, 40, 40)
+
+
+def depth_to_gray(depth: np.ndarray) -> np.ndarray:
+    """(h, w) uint8: near is bright, far is dark, no-hit pixels black."""
+    valid = depth > 0
+    if not valid.any():
+        return np.zeros(depth.shape, np.uint8)
+    near, far = np.percentile(depth[valid], [0.5, 99.5])
+    scaled = 1.0 - (depth - near) / max(far - near, 1e-6)
+    gray = (np.clip(scaled, 0, 1) * 205 + 50).astype(np.uint8)
+    gray[~valid] = 0
+    return gray
+
+
+def draw_record(record: ImageRecord, max_grasps: int = 60, seed: int = 0):
+    """A PIL image of ``record`` with up to ``max_grasps`` grasps of each label drawn."""
+    from PIL import Image, ImageDraw
+
+    image = Image.fromarray(depth_to_gray(record.depth)).convert("RGB")
+    draw = ImageDraw.Draw(image)
+    table = record.grasps
+    labels = table.column("label").to_numpy()
+    rng = np.random.default_rng(seed)
+    # Negatives first, so positives stay visible on top.
+    for label, color in ((0, NEGATIVE), (1, POSITIVE)):
+        rows = np.flatnonzero(labels == label)
+        if len(rows) > max_grasps:
+            rows = np.sort(rng.choice(rows, max_grasps, replace=False))
+        if not len(rows):
+            continue
+        cols = {k: table.column(k).to_numpy()[rows] for k in ("u", "v", "angle", "width_px", "jaw_px")}
+        corners = grasp_corners(cols["u"], cols["v"], cols["angle"], cols["width_px"], cols["jaw_px"])
+        for rectangle in corners:
+            points = [tuple(p) for p in rectangle]
+            draw.line([*points, points[0]], fill=color, width=2)
+    return image
+
+
+def draw_preview(
+    dataset: str, out: Path | str, image: int | None = None, max_grasps: int = 60
+) -> Path:
+    """Write a PNG of one image of ``dataset`` with its grasps; returns its path.
+
+    ``image`` counts images across committed shards in order; by default the first image
+    that has both positive and negative grasps (else the first with any) is drawn.
+
+    Raises
+    ------
+    LookupError
+        when the dataset has no such image, or no image with grasps.
+    """
+    ds = open_dataset(str(dataset))
+    chosen = None
+    fallback = None
+    for index, record in enumerate(ds.iter_images()):
+        if image is not None:
+            if index == image:
+                chosen = record
+                break
+            continue
+        labels = record.grasps.column("label").to_numpy()
+        if fallback is None and len(labels):
+            fallback = record
+        if labels.any() and not labels.all():
+            chosen = record
+            break
+    chosen = chosen or (fallback if image is None else None)
+    if chosen is None:
+        raise LookupError(
+            f"{dataset} has no image {image}" if image is not None else f"{dataset} has no grasps"
+        )
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    draw_record(chosen, max_grasps).save(out)
+    return out

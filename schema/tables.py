@@ -1,0 +1,71 @@
+"""Arrow schemas of grasps.parquet and objects.parquet, declared, never inferred.
+
+Every field carries its unit and meaning in the field metadata; the schema version is in
+the schema metadata of every file, so a reader can check what it opens.
+"""
+
+from __future__ import annotations
+
+import pyarrow as pa
+
+from gmd.schema.metrics import METRIC_NAMES
+
+SCHEMA_VERSION = "1.0"
+
+# Stages that decide a label. ``provisional`` is the force-closure-and-sim-success rule
+# used until a trained evaluator labels; ``coarse`` and ``fine`` are the evaluator's stages.
+STAGES = ("provisional", "coarse", "fine")
+OBJECT_STATUSES = ("ok", "failed")
+
+
+def _field(name: str, dtype: pa.DataType, unit: str, meaning: str, nullable: bool = False):
+    return pa.field(name, dtype, nullable=nullable, metadata={"unit": unit, "meaning": meaning})
+
+
+_GRASP_FIELDS = [
+    _field("image_id", pa.int32(), "", "index of the image in this shard's images.zarr"),
+    _field("object_id", pa.string(), "", "object id, a row of objects.parquet"),
+    _field("candidate_id", pa.int64(), "", "index of the candidate among the object's samples"),
+    _field("u", pa.float32(), "px", "grasp centre, image column"),
+    _field("v", pa.float32(), "px", "grasp centre, image row"),
+    _field("angle", pa.float32(), "rad", "grasp axis from +u towards +v, in [-pi/2, pi/2)"),
+    _field("width_px", pa.float32(), "px", "opening width along the grasp axis"),
+    _field("jaw_px", pa.float32(), "px", "jaw (finger) size across the grasp axis"),
+    _field("x", pa.float64(), "m", "grasp centre, world x"),
+    _field("y", pa.float64(), "m", "grasp centre, world y"),
+    _field("z", pa.float64(), "m", "grasp plane height above the table top"),
+    _field("phi", pa.float64(), "rad", "grasp axis from world +x towards +y, in [-pi/2, pi/2)"),
+    _field("width", pa.float64(), "m", "opening: contact distance where found, else maximum"),
+    _field("label", pa.int8(), "", "1 = feasible grasp, 0 = not"),
+    _field("stage", pa.dictionary(pa.int8(), pa.string()), "", "what decided: " + "/".join(STAGES)),
+    _field("p_xgb", pa.float32(), "", "fine model XGBoost probability", nullable=True),
+    _field("p_svm", pa.float32(), "", "fine model SVM probability", nullable=True),
+]
+
+GRASPS_SCHEMA = pa.schema(
+    _GRASP_FIELDS
+    + [
+        _field(name, pa.float64(), "see docs/metrics.md", f"metric {name}; null = not computed", True)
+        for name in METRIC_NAMES
+    ],
+    metadata={"schema_version": SCHEMA_VERSION, "table": "grasps"},
+)
+
+OBJECTS_SCHEMA = pa.schema(
+    [
+        _field("object_id", pa.string(), "", "object id, unique within the dataset"),
+        _field("source", pa.string(), "", "path or URL of the mesh or URDF it came from"),
+        _field("content_hash", pa.string(), "", "sha256 of the source mesh bytes", True),
+        _field("scale", pa.float64(), "", "factor applied to the source mesh", True),
+        _field("pose", pa.list_(pa.float64(), 16), "m", "4x4 source-to-world, row-major", True),
+        _field("mass", pa.float64(), "kg", "from volume and density", True),
+        _field("status", pa.string(), "", "/".join(OBJECT_STATUSES)),
+        _field("error", pa.string(), "", "why it failed; null when ok", True),
+        _field("n_candidates", pa.int64(), "", "candidates sampled", True),
+        _field("n_positive", pa.int64(), "", "positive grasps kept", True),
+        _field("n_negative", pa.int64(), "", "negative grasps kept", True),
+        _field("n_trials", pa.int64(), "", "physics trials run", True),
+        _field("seconds", pa.float64(), "s", "wall time spent on the object", True),
+    ],
+    metadata={"schema_version": SCHEMA_VERSION, "table": "objects"},
+)

@@ -1,0 +1,202 @@
+"""Write a shard to a temporary place, then commit it: atomic rename plus manifest entry.
+
+The manifest is the truth. A shard directory that is not listed in it does not exist for a
+reader, so a crash at any point leaves either no shard or a whole one, and a shard that is
+committed twice (a retried task) appears once.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as dt
+import fcntl
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from gmd.schema.tables import GRASPS_SCHEMA, OBJECTS_SCHEMA, SCHEMA_VERSION
+
+MANIFEST = "manifest.json"
+SHARDS = "shards"
+TEMP_PREFIX = ".tmp-"
+
+
+def sha256_file(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def sha256_tree(root: Path) -> str:
+    """Hash of a directory: its relative file names and their contents, in sorted order."""
+    digest = hashlib.sha256()
+    for path in sorted(p for p in root.rglob("*") if p.is_file()):
+        digest.update(path.relative_to(root).as_posix().encode())
+        digest.update(sha256_file(path).encode())
+    return digest.hexdigest()
+
+
+def shard_checksums(shard_dir: Path) -> dict[str, str]:
+    """sha256 of each file of a shard, the zarr store hashed as one tree."""
+    return {
+        "images.zarr": sha256_tree(shard_dir / "images.zarr"),
+        "grasps.parquet": sha256_file(shard_dir / "grasps.parquet"),
+        "objects.parquet": sha256_file(shard_dir / "objects.parquet"),
+    }
+
+
+def _atomic_write_json(path: Path, payload: dict[str, Any]) -> None:
+    temp = path.with_name(f"{path.name}.{uuid.uuid4().hex}.tmp")
+    with open(temp, "w") as handle:
+        json.dump(payload, handle, indent=2, sort_keys=True)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(temp, path)
+
+
+@contextlib.contextmanager
+def _manifest_lock(root: Path) -> Iterator[None]:
+    # Several committers (coordinators, retried drivers) may share one dataset directory.
+    with open(root / ".manifest.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def read_manifest(root: Path) -> dict[str, Any]:
+    with open(Path(root) / MANIFEST) as handle:
+        return json.load(handle)
+
+
+def create_dataset(
+    root: str | os.PathLike, job: dict[str, Any], gripper: dict[str, Any], evaluator: dict[str, Any]
+) -> dict[str, Any]:
+    """Create the dataset directory and its manifest, or return the existing manifest.
+
+    An existing dataset is reused only when its job parameters are the same, so that a
+    resumed run adds the missing shards and never mixes two different jobs.
+    """
+    root = Path(root)
+    (root / SHARDS).mkdir(parents=True, exist_ok=True)
+    with _manifest_lock(root):
+        if (root / MANIFEST).exists():
+            manifest = read_manifest(root)
+            if manifest.get("job") != job or manifest.get("gripper") != gripper:
+                raise FileExistsError(
+                    f"{root} holds a dataset of a different job; choose another --out"
+                )
+            return manifest
+        manifest = {
+            "dataset_id": uuid.uuid4().hex,
+            "schema_version": SCHEMA_VERSION,
+            "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+            "job": job,
+            "gripper": gripper,
+            "evaluator": evaluator,
+            "shards": {},
+        }
+        _atomic_write_json(root / MANIFEST, manifest)
+        return manifest
+
+
+def new_temp_shard(root: str | os.PathLike, shard_id: str) -> Path:
+    """A fresh private directory for one attempt at writing a shard."""
+    path = Path(root) / SHARDS / f"{TEMP_PREFIX}{shard_id}-{uuid.uuid4().hex[:12]}"
+    path.mkdir(parents=True)
+    return path
+
+
+def write_shard_files(
+    shard_dir: Path,
+    depth: np.ndarray,
+    intrinsics: np.ndarray,
+    extrinsics: np.ndarray,
+    object_index: np.ndarray,
+    grasps: pa.Table,
+    objects: pa.Table,
+) -> None:
+    """Write images.zarr, grasps.parquet and objects.parquet into ``shard_dir``.
+
+    Parameters
+    ----------
+    depth : (n, h, w) float32, metres along the camera z axis, 0 where nothing was hit
+    intrinsics : (n, 3, 3) float64, pixels
+    extrinsics : (n, 4, 4) float64, world-to-camera, OpenCV convention
+    object_index : (n,) int32, row of objects.parquet each image shows
+    grasps, objects : tables in GRASPS_SCHEMA and OBJECTS_SCHEMA
+    """
+    import zarr
+    from zarr.codecs import BloscCodec
+
+    n = len(depth)
+    height, width = depth.shape[1:] if n else (0, 0)
+    group = zarr.open_group(shard_dir / "images.zarr", mode="w", zarr_format=3)
+    group.attrs.update({"schema_version": SCHEMA_VERSION, "depth_unit": "m"})
+    compressor = BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")
+    arrays = {
+        "depth": (np.asarray(depth, np.float32).reshape(n, height, width), (1, height, width)),
+        "intrinsics": (np.asarray(intrinsics, np.float64).reshape(n, 3, 3), (max(n, 1), 3, 3)),
+        "extrinsics": (np.asarray(extrinsics, np.float64).reshape(n, 4, 4), (max(n, 1), 4, 4)),
+        "object_index": (np.asarray(object_index, np.int32).reshape(n), (max(n, 1),)),
+        "image_id": (np.arange(n, dtype=np.int32), (max(n, 1),)),
+    }
+    for name, (values, chunks) in arrays.items():
+        chunks = tuple(max(c, 1) for c in chunks)
+        array = group.create_array(
+            name, shape=values.shape, chunks=chunks, dtype=values.dtype, compressors=compressor
+        )
+        if n:
+            array[...] = values
+    pq.write_table(grasps.cast(GRASPS_SCHEMA), shard_dir / "grasps.parquet")
+    pq.write_table(objects.cast(OBJECTS_SCHEMA), shard_dir / "objects.parquet")
+
+
+def commit_shard(
+    root: str | os.PathLike, shard_id: str, temp_dir: Path, counts: dict[str, int]
+) -> bool:
+    """Make a written shard visible. Returns False if it was already committed.
+
+    Idempotent: a second commit of the same shard id (a task that ran twice) discards its
+    copy. A directory under the final name that the manifest does not list is the remnant
+    of a commit that crashed between rename and manifest write; it is replaced.
+    """
+    root = Path(root)
+    final = root / SHARDS / shard_id
+    with _manifest_lock(root):
+        manifest = read_manifest(root)
+        if shard_id in manifest["shards"]:
+            shutil.rmtree(temp_dir, ignore_errors=True)
+            return False
+        if final.exists():
+            shutil.rmtree(final)
+        checksums = shard_checksums(temp_dir)
+        os.rename(temp_dir, final)
+        manifest["shards"][shard_id] = {
+            **counts,
+            "sha256": checksums,
+            "committed": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        }
+        _atomic_write_json(root / MANIFEST, manifest)
+    return True
+
+
+def remove_stale_temps(root: str | os.PathLike) -> int:
+    """Delete temporary shard directories left by crashed attempts; returns how many."""
+    shards = Path(root) / SHARDS
+    stale = [p for p in shards.glob(f"{TEMP_PREFIX}*") if p.is_dir()] if shards.exists() else []
+    for path in stale:
+        shutil.rmtree(path, ignore_errors=True)
+    return len(stale)

@@ -1,0 +1,166 @@
+"""The ``gmd`` command line: run a job locally or on a cluster, and preview a dataset."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+from pathlib import Path
+
+DEFAULT_OUT = "gmd-dataset"
+
+
+def _run_parser(commands) -> None:
+    run = commands.add_parser(
+        "run",
+        help="annotate a corpus into a dataset (local Ray, or a cluster with --address)",
+        description="Annotate a corpus of meshes or URDFs into a GMD dataset.",
+    )
+    run.add_argument("corpus", nargs="?", help="directory of meshes/URDFs, or a manifest file")
+    run.add_argument("--demo", action="store_true", help="use the bundled pybullet_data demo set")
+    run.add_argument("--out", default=DEFAULT_OUT, help=f"dataset directory (default {DEFAULT_OUT})")
+    run.add_argument("--workers", type=int, default=None, help="local Ray CPUs (default: all)")
+    run.add_argument("--address", default=None, help="existing Ray cluster, e.g. ray://head:10001")
+    run.add_argument("--shard-size", type=int, default=4, help="objects per shard (default 4)")
+    run.add_argument("--limit", type=int, default=None, help="only the first N objects")
+    run.add_argument("--grid-step", type=float, default=0.005, help="m between centres (0.005)")
+    run.add_argument("--angles", type=int, default=20, help="angles in [-pi/2, pi/2) (20)")
+    run.add_argument("--views", type=int, default=5, help="depth images per object (5)")
+    run.add_argument("--image-size", type=int, default=600, help="image side in pixels (600)")
+    run.add_argument("--target-size", type=float, default=0.12, help="object size in m (0.12)")
+    run.add_argument("--gripper", default="default", help="gripper preset: default, franka")
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--cache-dir", default=None, help="preparation cache (~/.cache/gmd)")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.set_defaults(handler=_cmd_run)
+
+
+def _preview_parser(commands) -> None:
+    preview = commands.add_parser(
+        "preview",
+        help="draw one image of a dataset with its grasps as a PNG",
+        description="Draw a depth image with its grasps: positives green, negatives red.",
+    )
+    preview.add_argument("dataset", help="dataset directory or fsspec URL")
+    preview.add_argument("--out", default="preview.png", help="PNG to write")
+    preview.add_argument("--image", type=int, default=None, help="image number (default: the first with grasps)")
+    preview.add_argument("--max-grasps", type=int, default=60, help="grasps drawn per label")
+    preview.set_defaults(handler=_cmd_preview)
+
+
+def _params_from_args(args):
+    from gmd.workers.gripper import PRESETS
+    from gmd.workers.pipeline import JobParams
+    from gmd.workers.preparation import PrepareParams
+    from gmd.workers.rendering import CameraParams
+    from gmd.workers.sampling import SamplingParams
+
+    if args.gripper not in PRESETS:
+        raise ValueError(f"unknown gripper preset {args.gripper!r}; choose from {', '.join(PRESETS)}")
+    return JobParams(
+        gripper=PRESETS[args.gripper],
+        sampling=SamplingParams(grid_step=args.grid_step, n_angles=args.angles),
+        prepare=PrepareParams(target_size=args.target_size),
+        camera=dataclasses.replace(
+            CameraParams(), n_views=args.views, width=args.image_size, height=args.image_size
+        ),
+        seed=args.seed,
+        shard_size=args.shard_size,
+    )
+
+
+def _cmd_run(args) -> int:
+    from tqdm import tqdm
+
+    from gmd.services.coordinator import run_job
+    from gmd.workers.corpus import demo_corpus, discover_corpus
+
+    if args.demo == bool(args.corpus):
+        raise ValueError("give a CORPUS path or --demo (one of them)")
+    entries = demo_corpus() if args.demo else discover_corpus(args.corpus)
+    if args.limit is not None:
+        entries = entries[: max(args.limit, 0)]
+    if not entries:
+        raise ValueError("--limit leaves no objects to annotate")
+    params = _params_from_args(args)
+    bar = tqdm(total=len(entries), unit="obj", disable=args.no_progress, dynamic_ncols=True)
+
+    def show(progress) -> None:
+        bar.n = progress.done
+        bar.set_postfix(
+            failed=progress.failed, grasps=progress.grasps, pos=progress.positives, refresh=False
+        )
+        bar.refresh()
+
+    try:
+        progress = run_job(
+            entries, args.out, params, args.workers, args.address, args.cache_dir, on_progress=show
+        )
+    finally:
+        bar.close()
+    out = Path(args.out).resolve()
+    preview = out / "preview.png"
+    summary = {
+        "dataset": str(out),
+        "objects": progress.done,
+        "failed": progress.failed,
+        "images": progress.images,
+        "grasps": progress.grasps,
+        "positives": progress.positives,
+        "negatives": progress.grasps - progress.positives,
+        "shards_committed": progress.shards_committed,
+        "shards_already_committed": progress.shards_skipped,
+        "shards_failed": progress.shards_failed,
+        "seconds": round(progress.elapsed, 1),
+    }
+    from gmd.schema.preview import draw_preview
+
+    try:
+        draw_preview(str(out), preview)
+        summary["preview"] = str(preview)
+    except LookupError:
+        summary["preview"] = None  # nothing was annotated, so nothing to draw
+    for error in progress.errors:
+        print(f"failed: {error['object_id']}: {error['error']}", file=sys.stderr)
+    print(json.dumps(summary, indent=2))
+    return 1 if progress.shards_failed else 0
+
+
+def _cmd_preview(args) -> int:
+    from gmd.schema.preview import draw_preview
+
+    path = draw_preview(args.dataset, Path(args.out), args.image, args.max_grasps)
+    print(path)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="gmd", description="GMD Factory: planar grasp datasets from object meshes."
+    )
+    commands = parser.add_subparsers(dest="command", required=True)
+    _run_parser(commands)
+    _preview_parser(commands)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.handler(args)
+    except KeyboardInterrupt:
+        print("interrupted; committed shards are kept, run the same command to resume", file=sys.stderr)
+        return 130
+    except (ValueError, FileNotFoundError, FileExistsError, LookupError) as error:
+        # User errors get one line, not a traceback.
+        print(f"gmd {args.command}: error: {error}", file=sys.stderr)
+        return 2
+    except OSError as error:
+        print(f"gmd {args.command}: error: {error}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    os._exit(main())

@@ -1,0 +1,140 @@
+"""Run a job on Ray: split the corpus into shards, one task per shard, commit as they finish.
+
+This is the embedded coordinator behind ``gmd run``: a local Ray started in process, or an
+existing cluster by address. Work in flight is bounded, results are collected with
+``ray.wait``, and each shard is committed exactly once (shards already in the manifest are
+skipped, so re-running the same command resumes an interrupted job).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from gmd.schema.writer import commit_shard, create_dataset, read_manifest, remove_stale_temps
+from gmd.workers.corpus import CorpusEntry
+from gmd.workers.pipeline import JobParams, process_shard
+
+# Workers are recycled after this many shard tasks: PyBullet and GL contexts leak memory.
+TASKS_PER_WORKER = 20
+# Ray retries a task whose worker died this many times.
+LOST_WORKER_RETRIES = 3
+# Our own retries of a shard whose task raised (objects fail alone; this is for the rest,
+# such as a full disk). After them the shard is reported failed and the job goes on.
+ERROR_RETRIES = 2
+
+
+@dataclass
+class JobProgress:
+    total_objects: int
+    done: int = 0
+    failed: int = 0
+    grasps: int = 0
+    positives: int = 0
+    images: int = 0
+    shards_committed: int = 0
+    shards_skipped: int = 0
+    shards_failed: list[dict[str, str]] = field(default_factory=list)
+    started: float = field(default_factory=time.monotonic)
+    errors: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def elapsed(self) -> float:
+        return time.monotonic() - self.started
+
+
+def shard_plan(entries: list[CorpusEntry], shard_size: int) -> list[tuple[str, list[CorpusEntry]]]:
+    """Deterministic shard ids and members: the same corpus always gives the same shards."""
+    if shard_size < 1:
+        raise ValueError(f"shard size must be at least 1, got {shard_size}")
+    return [
+        (f"shard-{i // shard_size:05d}", entries[i : i + shard_size])
+        for i in range(0, len(entries), shard_size)
+    ]
+
+
+def init_ray(workers: int | None, address: str | None) -> None:
+    import ray
+
+    if ray.is_initialized():
+        return
+    if address:
+        ray.init(address=address, log_to_driver=False)
+        return
+    ray.init(
+        num_cpus=workers or os.cpu_count(),
+        include_dashboard=False,
+        log_to_driver=False,
+        # The store holds only shard summaries and the job parameters.
+        object_store_memory=256 * 1024 * 1024,
+    )
+
+
+def run_job(
+    entries: list[CorpusEntry],
+    out: str | os.PathLike,
+    params: JobParams,
+    workers: int | None = None,
+    address: str | None = None,
+    cache_dir: str | None = None,
+    on_progress: Callable[[JobProgress], None] | None = None,
+) -> JobProgress:
+    """Annotate ``entries`` into the dataset at ``out`` and return the final progress."""
+    import ray
+
+    out = Path(out).resolve()
+    job = {"params": params.to_dict(), "objects": [e.object_id for e in entries]}
+    create_dataset(out, job=job, gripper=params.gripper.to_dict(), evaluator={"id": "provisional"})
+    remove_stale_temps(out)
+    committed = set(read_manifest(out)["shards"])
+    plan = shard_plan(entries, params.shard_size)
+    progress = JobProgress(total_objects=len(entries))
+    for shard_id, members in plan:
+        if shard_id in committed:
+            progress.shards_skipped += 1
+            progress.done += len(members)
+    if on_progress:
+        on_progress(progress)
+
+    init_ray(workers, address)
+    shard_task = ray.remote(
+        num_cpus=1, max_calls=TASKS_PER_WORKER, max_retries=LOST_WORKER_RETRIES
+    )(process_shard)
+    params_ref = ray.put(params)
+    pending_plan = [(sid, members) for sid, members in plan if sid not in committed]
+    max_in_flight = 2 * max(1, int(ray.cluster_resources().get("CPU", 1)))
+    in_flight: dict[Any, tuple[str, list[CorpusEntry], int]] = {}
+    cache = cache_dir or os.environ.get("GMD_CACHE_DIR")
+    while pending_plan or in_flight:
+        while pending_plan and len(in_flight) < max_in_flight:
+            shard_id, members = pending_plan.pop(0)
+            ref = shard_task.remote(shard_id, members, params_ref, str(out), cache)
+            in_flight[ref] = (shard_id, members, 0)
+        ready, _ = ray.wait(list(in_flight), num_returns=1)
+        for ref in ready:
+            shard_id, members, attempt = in_flight.pop(ref)
+            try:
+                summary = ray.get(ref)
+            except Exception as error:  # the task itself failed, not one of its objects
+                if attempt < ERROR_RETRIES:
+                    retry = shard_task.remote(shard_id, members, params_ref, str(out), cache)
+                    in_flight[retry] = (shard_id, members, attempt + 1)
+                else:
+                    progress.shards_failed.append({"shard_id": shard_id, "error": str(error)})
+                continue
+            if commit_shard(out, shard_id, Path(summary["temp_dir"]), summary["counts"]):
+                progress.shards_committed += 1
+            counts = summary["counts"]
+            progress.done += counts["objects"]
+            progress.failed += counts["failed"]
+            progress.grasps += counts["grasps"]
+            progress.positives += counts["positives"]
+            progress.images += counts["images"]
+            progress.errors.extend(o for o in summary["objects"] if o["status"] == "failed")
+            if on_progress:
+                on_progress(progress)
+    return progress

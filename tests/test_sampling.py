@@ -1,0 +1,91 @@
+import numpy as np
+import pytest
+
+from gmd.workers.sampling import (
+    SamplingParams,
+    angle_set,
+    grasp_height,
+    sample_candidates,
+    segments_meet_box,
+)
+
+BOUNDS = np.array([[-0.03, -0.02, 0.0], [0.03, 0.02, 0.08]])
+
+
+def _meets_by_dense_points(starts, ends, box_min, box_max, margin=0.0, n=2001):
+    t = np.linspace(0, 1, n)[None, :, None]
+    points = starts[:, None, :] + t * (ends - starts)[:, None, :]
+    inside = np.all((points >= box_min - margin) & (points <= box_max + margin), axis=2)
+    return inside.any(axis=1)
+
+
+def _assert_exact(got, starts, ends, box_min, box_max):
+    # Dense points can step over a segment that only grazes a corner: every segment with a
+    # point strictly inside must be kept, and every kept one must come within a point gap.
+    gap = np.max(np.linalg.norm(ends - starts, axis=1)) / 2000
+    assert np.all(got[_meets_by_dense_points(starts, ends, box_min, box_max)])
+    assert np.all(_meets_by_dense_points(starts, ends, box_min, box_max, margin=gap)[got])
+
+
+def test_angle_set_is_uniform_over_half_turn():
+    angles = angle_set(20)
+    assert len(angles) == 20
+    assert angles[0] == pytest.approx(-np.pi / 2)
+    assert np.all(angles < np.pi / 2)
+    assert np.allclose(np.diff(angles), np.pi / 20)
+
+
+def test_candidates_lie_on_grid_with_all_angles():
+    params = SamplingParams(grid_step=0.005, n_angles=20)
+    candidates = sample_candidates(BOUNDS, 0.10, params)
+    xy = candidates.centers[:, :2]
+    center = BOUNDS[:, :2].mean(axis=0)
+    steps = (xy - center) / params.grid_step
+    assert np.allclose(steps, np.round(steps), atol=1e-9)
+    # Centres stay inside the box extended by half the opening on each side.
+    assert np.all(xy >= BOUNDS[0, :2] - 0.05 - 1e-12)
+    assert np.all(xy <= BOUNDS[1, :2] + 0.05 + 1e-12)
+    assert set(np.round(candidates.phis, 9)) == set(np.round(angle_set(20), 9))
+    # The object's own centre is sampled at every angle.
+    at_center = np.all(np.isclose(xy, center), axis=1)
+    assert at_center.sum() == 20
+
+
+def test_kept_exactly_the_segments_that_meet_the_box():
+    params = SamplingParams(grid_step=0.01, n_angles=12)
+    candidates = sample_candidates(BOUNDS, 0.10, params)
+    half = 0.05 * candidates.axes[:, :2]
+    xy = candidates.centers[:, :2]
+    box_min, box_max = BOUNDS[0, :2], BOUNDS[1, :2]
+    assert _meets_by_dense_points(xy - half, xy + half, box_min, box_max, margin=1e-4).all()
+    rng = np.random.default_rng(0)
+    starts = rng.uniform(-0.08, 0.08, (4000, 2))
+    ends = starts + rng.uniform(-0.1, 0.1, (4000, 2))
+    got = segments_meet_box(starts, ends, box_min, box_max)
+    assert 0.2 < got.mean() < 0.8
+    _assert_exact(got, starts, ends, box_min, box_max)
+
+
+def test_count_grows_with_footprint_and_density():
+    small = sample_candidates(BOUNDS, 0.10, SamplingParams())
+    large_bounds = BOUNDS * np.array([[2, 2, 1], [2, 2, 1]])
+    large = sample_candidates(large_bounds, 0.10, SamplingParams())
+    coarse = sample_candidates(BOUNDS, 0.10, SamplingParams(grid_step=0.01))
+    assert len(large) > len(small) > len(coarse)
+    # Halving the step roughly quadruples the count.
+    assert 3.0 < len(small) / len(coarse) < 5.0
+
+
+def test_grasp_plane_height_is_depth_below_top_clamped_to_clearance():
+    params = SamplingParams(depth=0.1, plane_clearance=0.015)
+    assert grasp_height(0.30, params) == pytest.approx(0.20)
+    assert grasp_height(0.05, params) == pytest.approx(0.015)
+    candidates = sample_candidates(BOUNDS, 0.10, params)
+    assert np.allclose(candidates.centers[:, 2], 0.015)
+
+
+def test_invalid_density_is_refused():
+    with pytest.raises(ValueError, match="grid step"):
+        SamplingParams(grid_step=0)
+    with pytest.raises(ValueError, match="angle"):
+        SamplingParams(n_angles=0)

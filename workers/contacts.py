@@ -1,0 +1,117 @@
+"""The ``contacts`` priori group: where the closing jaws meet the surface, and what it means.
+
+Each jaw casts a ray along the closing line in the grasp plane, inward from its open
+position; the first hits are the contacts. Vectorised over candidates with trimesh ray
+casting (Embree when ``embreex`` is installed).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gmd.schema.metrics import METRIC_GROUPS
+from gmd.workers.gripper import GripperSpec
+from gmd.workers.sampling import Candidates
+
+CONTACT_METRICS = METRIC_GROUPS["contacts"]
+
+
+@dataclass
+class ContactResult:
+    """Contacts of a batch of candidates.
+
+    Attributes
+    ----------
+    metrics : dict of (n,) float64, the six ``contacts`` metrics (NaN where undefined)
+    points : (n, 2, 3) float64, metres, contact of the left and right jaw (NaN if none)
+    normals : (n, 2, 3) float64, outward unit surface normals at the contacts
+    """
+
+    metrics: dict[str, np.ndarray]
+    points: np.ndarray
+    normals: np.ndarray
+
+
+def ray_backend(mesh) -> str:
+    """Name of the active ray-casting backend for ``mesh``."""
+    return "embree" if "embree" in type(mesh.ray).__module__ else "triangle (slow fallback)"
+
+
+def _first_hits(mesh, origins: np.ndarray, directions: np.ndarray):
+    """Distance, point and outward normal of the first hit of each ray (NaN where none)."""
+    n = len(origins)
+    distance = np.full(n, np.nan)
+    points = np.full((n, 3), np.nan)
+    normals = np.full((n, 3), np.nan)
+    if n == 0:
+        return distance, points, normals
+    triangles, rays, locations = mesh.ray.intersects_id(
+        origins, directions, multiple_hits=False, return_locations=True
+    )
+    points[rays] = locations
+    normals[rays] = mesh.face_normals[triangles]
+    distance[rays] = np.einsum("ij,ij->i", locations - origins[rays], directions[rays])
+    return distance, points, normals
+
+
+def compute_contacts(mesh, candidates: Candidates, gripper: GripperSpec) -> ContactResult:
+    """The ``contacts`` group for every candidate.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh, the object in the world frame
+    candidates : Candidates
+    gripper : GripperSpec, its ``max_opening`` and ``friction`` are used
+
+    Returns
+    -------
+    result : ContactResult
+    """
+    axes = candidates.axes
+    half = gripper.max_opening / 2
+    left_origin = candidates.centers - half * axes
+    right_origin = candidates.centers + half * axes
+    left_t, left_p, left_n = _first_hits(mesh, left_origin, axes)
+    right_t, right_p, right_n = _first_hits(mesh, right_origin, -axes)
+
+    with np.errstate(invalid="ignore"):
+        # A front face faces the jaw that reaches it; a back face means the jaw started
+        # inside the object, i.e. the object does not fit in the opening there.
+        left_front = np.einsum("ij,ij->i", left_n, axes) < 0
+        right_front = np.einsum("ij,ij->i", right_n, axes) > 0
+        found = (
+            np.isfinite(left_t)
+            & np.isfinite(right_t)
+            & left_front
+            & right_front
+            & (left_t >= 0)
+            & (right_t >= 0)
+            & (left_t + right_t <= gripper.max_opening)
+        )
+        line = right_p - left_p
+        width = np.linalg.norm(line, axis=1)
+        direction = line / np.where(width > 0, width, 1.0)[:, None]
+        # Angle of each contact's inward normal to the line joining the contacts.
+        left_angle = np.arccos(np.clip(np.einsum("ij,ij->i", -left_n, direction), -1, 1))
+        right_angle = np.arccos(np.clip(np.einsum("ij,ij->i", right_n, direction), -1, 1))
+        worst_cone = np.maximum(left_angle, right_angle)
+        left_axis = np.arccos(np.clip(np.einsum("ij,ij->i", -left_n, axes), -1, 1))
+        right_axis = np.arccos(np.clip(np.einsum("ij,ij->i", right_n, axes), -1, 1))
+
+    nan = np.full(len(candidates), np.nan)
+    cone_half_angle = np.arctan(gripper.friction)
+    metrics = {
+        "contact_found": found.astype(np.float64),
+        "grasp_width": np.where(found, width, nan),
+        "width_margin": np.where(found, gripper.max_opening - width, nan),
+        "antipodal_angle": np.where(found, np.maximum(left_axis, right_axis), nan),
+        "force_closure": (found & (worst_cone <= cone_half_angle)).astype(np.float64),
+        "min_friction": np.where(found, np.tan(np.minimum(worst_cone, np.pi / 2 - 1e-9)), nan),
+    }
+    points = np.stack([left_p, right_p], axis=1)
+    normals = np.stack([left_n, right_n], axis=1)
+    points[~found] = np.nan
+    normals[~found] = np.nan
+    return ContactResult(metrics=metrics, points=points, normals=normals)

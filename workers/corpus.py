@@ -1,0 +1,108 @@
+"""Corpora: a directory of meshes or URDFs, a manifest file listing them, or the demo set.
+
+The demo corpus is a fixed subset of the meshes shipped in the ``pybullet_data`` package,
+so a fresh install runs without downloading anything.
+"""
+
+from __future__ import annotations
+
+import json
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+
+from gmd.workers.meshes import CORPUS_SUFFIXES
+
+# Objects of pybullet_data used by `gmd run --demo`, relative to pybullet_data's folder:
+# ten of the random_urdfs blobs and five single objects of everyday shapes.
+DEMO_OBJECTS = (
+    *(f"random_urdfs/{i:03d}/{i:03d}.urdf" for i in (0, 1, 2, 3, 4, 5, 6, 7, 8, 9)),
+    "objects/mug.urdf",
+    "duck_vhacd.urdf",
+    "teddy_vhacd.urdf",
+    "lego/lego.urdf",
+    "jenga/jenga.urdf",
+)
+
+
+class CorpusError(ValueError):
+    """The corpus as a whole cannot be used (missing, empty, malformed manifest)."""
+
+
+@dataclass(frozen=True)
+class CorpusEntry:
+    object_id: str  # unique within the corpus; its path relative to the corpus root
+    path: str
+
+
+def _urdf_meshes(urdf: Path) -> set[Path]:
+    try:
+        root = ET.parse(urdf).getroot()
+    except ET.ParseError:
+        return set()
+    found = set()
+    for mesh in root.iter("mesh"):
+        if mesh.get("filename") and "://" not in mesh.get("filename"):
+            found.add((urdf.parent / mesh.get("filename")).resolve())
+    return found
+
+
+def discover_corpus(path: str | Path) -> list[CorpusEntry]:
+    """The entries of a corpus directory or manifest file, sorted by id.
+
+    A directory contributes every mesh and URDF below it, except meshes that a URDF in it
+    refers to (those belong to the URDF). A manifest is a ``.txt`` file with one path per
+    line (``#`` starts a comment) or a ``.json`` list of paths, relative to its own folder.
+
+    Raises
+    ------
+    CorpusError
+        when the path does not exist or holds no usable entry.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise CorpusError(f"corpus not found: {path}")
+    if path.is_dir():
+        files = sorted(
+            p for p in path.rglob("*") if p.is_file() and p.suffix.lower() in CORPUS_SUFFIXES
+        )
+        owned = set().union(*(_urdf_meshes(p) for p in files if p.suffix.lower() == ".urdf"))
+        entries = [
+            CorpusEntry(p.relative_to(path).as_posix(), str(p))
+            for p in files
+            if p.resolve() not in owned
+        ]
+    else:
+        entries = _manifest_entries(path)
+    if not entries:
+        raise CorpusError(f"corpus {path} holds no meshes or URDFs ({', '.join(CORPUS_SUFFIXES)})")
+    return sorted(entries, key=lambda e: e.object_id)
+
+
+def _manifest_entries(manifest: Path) -> list[CorpusEntry]:
+    text = manifest.read_text(errors="replace")
+    if manifest.suffix.lower() == ".json":
+        try:
+            listed = json.loads(text)
+        except json.JSONDecodeError as error:
+            raise CorpusError(f"corpus manifest {manifest} is not valid JSON: {error}") from None
+        if not isinstance(listed, list) or not all(isinstance(x, str) for x in listed):
+            raise CorpusError(f"corpus manifest {manifest} must be a JSON list of paths")
+    else:
+        listed = [line.split("#", 1)[0].strip() for line in text.splitlines()]
+        listed = [line for line in listed if line]
+    entries, seen = [], set()
+    for item in listed:
+        if item in seen:
+            continue
+        seen.add(item)
+        entries.append(CorpusEntry(item, str((manifest.parent / item).resolve())))
+    return entries
+
+
+def demo_corpus() -> list[CorpusEntry]:
+    """The documented demo subset of pybullet_data (see DEMO_OBJECTS)."""
+    import pybullet_data
+
+    root = Path(pybullet_data.getDataPath())
+    return [CorpusEntry(name, str(root / name)) for name in DEMO_OBJECTS]

@@ -1,0 +1,258 @@
+"""The per-object pipeline and the shard task that runs it for K objects.
+
+load -> normalise -> sample -> contacts -> trials (force-closure candidates only) ->
+provisional label -> balance -> render -> project -> rows. A failing object becomes a
+``failed`` row with its reason; it never fails the shard.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from gmd.evaluator.labelling import balance, provisional_labels
+from gmd.schema.conventions import project_grasps, wrap_angle
+from gmd.schema.metrics import METRIC_NAMES
+from gmd.schema.tables import GRASPS_SCHEMA, OBJECTS_SCHEMA
+from gmd.schema.writer import new_temp_shard, write_shard_files
+from gmd.workers.contacts import compute_contacts
+from gmd.workers.corpus import CorpusEntry
+from gmd.workers.gripper import GripperSpec
+from gmd.workers.meshes import LoadLimits, MeshRejected, load_mesh
+from gmd.workers.physics import TrialParams, world_for
+from gmd.workers.preparation import PrepareParams, prepare_object
+from gmd.workers.rendering import CameraParams, renderer_for, sample_cameras
+from gmd.workers.sampling import SamplingParams, sample_candidates
+
+
+@dataclass(frozen=True)
+class JobParams:
+    """Everything that determines a job's output; recorded in the dataset manifest."""
+
+    gripper: GripperSpec = field(default_factory=GripperSpec)
+    sampling: SamplingParams = field(default_factory=SamplingParams)
+    prepare: PrepareParams = field(default_factory=PrepareParams)
+    trial: TrialParams = field(default_factory=TrialParams)
+    camera: CameraParams = field(default_factory=CameraParams)
+    limits: LoadLimits = field(default_factory=LoadLimits)
+    seed: int = 0
+    shard_size: int = 4
+
+    def to_dict(self) -> dict[str, Any]:
+        values = dataclasses.asdict(self)
+        values["camera"]["distance"] = list(values["camera"]["distance"])
+        return values
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> JobParams:
+        parts = {
+            "gripper": GripperSpec,
+            "sampling": SamplingParams,
+            "prepare": PrepareParams,
+            "trial": TrialParams,
+            "camera": CameraParams,
+            "limits": LoadLimits,
+        }
+        kwargs = {k: v for k, v in values.items() if k not in parts}
+        for name, kind in parts.items():
+            if name in values:
+                sub = dict(values[name])
+                if name == "camera" and "distance" in sub:
+                    sub["distance"] = tuple(sub["distance"])
+                kwargs[name] = kind(**sub)
+        return cls(**kwargs)
+
+
+@dataclass
+class ObjectResult:
+    row: dict[str, Any]
+    depth: np.ndarray | None = None  # (5, h, w) float32
+    intrinsics: np.ndarray | None = None
+    extrinsics: np.ndarray | None = None
+    grasps: dict[str, np.ndarray] | None = None  # columns, rows of all images
+
+
+def object_rng(seed: int, object_id: str) -> np.random.Generator:
+    """A generator that depends only on the job seed and the object, not on sharding."""
+    digest = hashlib.sha256(object_id.encode()).digest()
+    return np.random.default_rng([seed, int.from_bytes(digest[:8], "little")])
+
+
+def process_object(
+    entry: CorpusEntry, params: JobParams, cache_dir: Path | None = None
+) -> ObjectResult:
+    """Run the whole pipeline for one object; failures come back as a failed row."""
+    started = time.perf_counter()
+    row: dict[str, Any] = {"object_id": entry.object_id, "source": entry.path, "status": "ok"}
+    try:
+        result = _annotate(entry, params, cache_dir, row)
+    except MeshRejected as error:
+        row.update(status="failed", error=str(error))
+        result = ObjectResult(row)
+    except Exception as error:  # a bug or a native failure must not cost the shard
+        last = traceback.extract_tb(error.__traceback__)[-1]
+        row.update(
+            status="failed",
+            error=f"{type(error).__name__}: {error} (at {Path(last.filename).name}:{last.lineno})",
+        )
+        result = ObjectResult(row)
+    row["seconds"] = time.perf_counter() - started
+    return result
+
+
+def _annotate(
+    entry: CorpusEntry, params: JobParams, cache_dir: Path | None, row: dict[str, Any]
+) -> ObjectResult:
+    gripper = params.gripper
+    rng = object_rng(params.seed, entry.object_id)
+    loaded = load_mesh(entry.path, params.limits)
+    row["content_hash"] = loaded.content_hash
+    prepared = prepare_object(loaded, gripper, params.prepare, cache_dir)
+    row.update(scale=prepared.scale, pose=prepared.pose.ravel().tolist(), mass=prepared.mass)
+
+    candidates = sample_candidates(prepared.mesh.bounds, gripper.max_opening, params.sampling)
+    metrics = {name: np.full(len(candidates), np.nan) for name in METRIC_NAMES}
+    contacts = compute_contacts(prepared.mesh, candidates, gripper)
+    metrics.update(contacts.metrics)
+    # Trials are costly: only candidates in force closure can pass the provisional rule.
+    in_closure = np.flatnonzero(metrics["force_closure"] == 1)
+    world = world_for(gripper)
+    world.load_object(prepared.collision_path, prepared.mass, prepared.body_pose)
+    trials = world.run_trials(
+        candidates.centers[in_closure], candidates.phis[in_closure], params.trial
+    )
+    for name, values in trials.items():
+        metrics[name][in_closure] = values
+
+    labels, rejected_by = provisional_labels(metrics)
+    keep = balance(labels, rejected_by, rng)
+    row.update(
+        n_candidates=len(candidates),
+        n_positive=int(labels[keep].sum()),
+        n_negative=int(len(keep) - labels[keep].sum()),
+        n_trials=len(in_closure),
+    )
+
+    intrinsics, extrinsics = sample_cameras(prepared.mesh.bounds.mean(axis=0), rng, params.camera)
+    renderer = renderer_for(params.camera.width, params.camera.height)
+    depth = renderer.render(prepared.mesh, intrinsics, extrinsics, params.camera.table_size)
+
+    centers, phis = candidates.centers[keep], candidates.phis[keep]
+    widths = np.where(
+        metrics["contact_found"][keep] == 1, metrics["grasp_width"][keep], gripper.max_opening
+    )
+    columns: dict[str, list[np.ndarray]] = {}
+    for image in range(len(extrinsics)):
+        projected = project_grasps(
+            centers, phis, widths, gripper.finger_width, intrinsics[image], extrinsics[image]
+        )
+        per_image = {
+            "image_id": np.full(len(keep), image, np.int32),
+            "candidate_id": keep,
+            **{k: projected[k] for k in ("u", "v", "angle", "width_px", "jaw_px")},
+            "x": centers[:, 0],
+            "y": centers[:, 1],
+            "z": centers[:, 2],
+            "phi": wrap_angle(phis),
+            "width": widths,
+            "label": labels[keep],
+            **{name: metrics[name][keep] for name in METRIC_NAMES},
+        }
+        for key, values in per_image.items():
+            columns.setdefault(key, []).append(values)
+    grasps = {key: np.concatenate(parts) for key, parts in columns.items()}
+    return ObjectResult(row, depth, intrinsics, extrinsics, grasps)
+
+
+def process_shard(
+    shard_id: str,
+    entries: list[CorpusEntry],
+    params: JobParams,
+    dataset_root: str,
+    cache_dir: str | None = None,
+) -> dict[str, Any]:
+    """Annotate K objects and write them as one uncommitted shard.
+
+    Returns
+    -------
+    summary : dict with ``shard_id``, ``temp_dir`` (to commit) and ``counts``
+    """
+    results = [process_object(e, params, Path(cache_dir) if cache_dir else None) for e in entries]
+    depth, intrinsics, extrinsics, object_index, grasp_parts = [], [], [], [], []
+    image_offset = 0
+    for index, result in enumerate(results):
+        if result.depth is None:
+            continue
+        n_images = len(result.depth)
+        depth.append(result.depth)
+        intrinsics.append(result.intrinsics)
+        extrinsics.append(result.extrinsics)
+        object_index.append(np.full(n_images, index, np.int32))
+        grasps = dict(result.grasps)
+        grasps["image_id"] = grasps["image_id"] + image_offset
+        grasps["object_id"] = np.full(len(grasps["image_id"]), result.row["object_id"], object)
+        grasp_parts.append(grasps)
+        image_offset += n_images
+    height, width = params.camera.height, params.camera.width
+    grasp_table = _grasp_table(grasp_parts)
+    object_table = pa.Table.from_pylist(
+        [{name: r.row.get(name) for name in OBJECTS_SCHEMA.names} for r in results],
+        schema=OBJECTS_SCHEMA,
+    )
+    temp_dir = new_temp_shard(dataset_root, shard_id)
+    write_shard_files(
+        temp_dir,
+        np.concatenate(depth) if depth else np.zeros((0, height, width), np.float32),
+        np.concatenate(intrinsics) if intrinsics else np.zeros((0, 3, 3)),
+        np.concatenate(extrinsics) if extrinsics else np.zeros((0, 4, 4)),
+        np.concatenate(object_index) if object_index else np.zeros(0, np.int32),
+        grasp_table,
+        object_table,
+    )
+    labels = grasp_table.column("label").to_numpy()
+    counts = {
+        "objects": len(results),
+        "failed": sum(r.row["status"] == "failed" for r in results),
+        "images": image_offset,
+        "grasps": len(labels),
+        "positives": int(labels.sum()),
+        "trials": sum(r.row.get("n_trials") or 0 for r in results),
+        "candidates": sum(r.row.get("n_candidates") or 0 for r in results),
+    }
+    return {
+        "shard_id": shard_id,
+        "temp_dir": str(temp_dir),
+        "counts": counts,
+        "objects": [{"object_id": r.row["object_id"], "status": r.row["status"],
+                     "error": r.row.get("error"), "seconds": r.row["seconds"]} for r in results],
+    }
+
+
+def _grasp_table(parts: list[dict[str, np.ndarray]]) -> pa.Table:
+    if not parts:
+        return GRASPS_SCHEMA.empty_table()
+    merged = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    n = len(merged["image_id"])
+    arrays = []
+    for schema_field in GRASPS_SCHEMA:
+        name = schema_field.name
+        if name == "stage":
+            values = pa.array(["provisional"] * n).dictionary_encode().cast(schema_field.type)
+        elif name in ("p_xgb", "p_svm"):
+            values = pa.nulls(n, schema_field.type)
+        elif name in METRIC_NAMES:
+            # NaN means "not computed" in memory; on disk it is a null, as the format says.
+            column = merged[name]
+            values = pa.array(column, schema_field.type, mask=np.isnan(column))
+        else:
+            values = pa.array(merged[name]).cast(schema_field.type)
+        arrays.append(values)
+    return pa.Table.from_arrays(arrays, schema=GRASPS_SCHEMA)

@@ -1,0 +1,160 @@
+"""Depth images of an object on the table from random near-vertical viewpoints (pyrender, EGL).
+
+Cameras look at the object from at most ``max_inclination`` off vertical with a random roll;
+intrinsics and extrinsics follow the conventions of ``gmd.schema.conventions``.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+# EGL is the only headless platform pyrender supports without a display; it must be chosen
+# before PyOpenGL is first imported anywhere in the process.
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+
+@dataclass(frozen=True)
+class CameraParams:
+    n_views: int = 5
+    width: int = 600
+    height: int = 600
+    fov_deg: float = 45.0  # vertical field of view
+    distance: tuple[float, float] = (0.45, 0.60)  # m from the look-at point
+    max_inclination_deg: float = 10.0
+    look_jitter: float = 0.01  # m, random offset of the look-at point
+    table_size: float = 1.0  # m, side of the square table top drawn in the images
+
+
+def intrinsics_matrix(params: CameraParams) -> np.ndarray:
+    """(3, 3) float64, pixels: square pixels, principal point at the image centre."""
+    focal = (params.height / 2) / np.tan(np.radians(params.fov_deg) / 2)
+    return np.array(
+        [[focal, 0.0, (params.width - 1) / 2], [0.0, focal, (params.height - 1) / 2], [0, 0, 1]]
+    )
+
+
+def look_at_extrinsics(position: np.ndarray, target: np.ndarray, roll: float) -> np.ndarray:
+    """World-to-camera (OpenCV) 4x4 for a camera at ``position`` looking at ``target``."""
+    forward = target - position
+    forward /= np.linalg.norm(forward)
+    # Any reference not parallel to the viewing direction gives a right-handed frame.
+    reference = np.array([1.0, 0.0, 0.0]) if abs(forward[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    right = np.cross(forward, reference)
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    cos_r, sin_r = np.cos(roll), np.sin(roll)
+    right, down = cos_r * right + sin_r * down, -sin_r * right + cos_r * down
+    rotation = np.stack([right, down, forward])  # rows: camera axes in world coordinates
+    extrinsics = np.eye(4)
+    extrinsics[:3, :3] = rotation
+    extrinsics[:3, 3] = -rotation @ position
+    return extrinsics
+
+
+def sample_cameras(
+    target: np.ndarray, rng: np.random.Generator, params: CameraParams = CameraParams()
+) -> tuple[np.ndarray, np.ndarray]:
+    """Random viewpoints around ``target``.
+
+    Returns
+    -------
+    intrinsics : (n, 3, 3) float64, pixels
+    extrinsics : (n, 4, 4) float64, world-to-camera, OpenCV convention
+    """
+    n = params.n_views
+    inclination = np.radians(params.max_inclination_deg) * np.sqrt(rng.uniform(0, 1, n))
+    azimuth = rng.uniform(-np.pi, np.pi, n)
+    distance = rng.uniform(*params.distance, n)
+    roll = rng.uniform(-np.pi, np.pi, n)
+    jitter = np.column_stack([rng.uniform(-1, 1, (n, 2)) * params.look_jitter, np.zeros(n)])
+    extrinsics = np.empty((n, 4, 4))
+    for i in range(n):
+        look = np.asarray(target, np.float64) + jitter[i]
+        offset = np.array(
+            [
+                np.sin(inclination[i]) * np.cos(azimuth[i]),
+                np.sin(inclination[i]) * np.sin(azimuth[i]),
+                np.cos(inclination[i]),
+            ]
+        )
+        extrinsics[i] = look_at_extrinsics(look + distance[i] * offset, look, roll[i])
+    intrinsics = np.repeat(intrinsics_matrix(params)[None], n, axis=0)
+    return intrinsics, extrinsics
+
+
+class DepthRenderer:
+    """One offscreen renderer per process, reused for every object.
+
+    Parameters
+    ----------
+    width, height : int, pixels
+    """
+
+    def __init__(self, width: int, height: int):
+        if not hasattr(np, "infty"):
+            # pyrender 0.1.45 still reads the alias numpy 2 removed (Mesh.bounds).
+            np.infty = np.inf
+        try:
+            import pyrender
+        except ImportError as error:
+            raise ImportError("rendering needs the 'pyrender' package and EGL") from error
+        self.pyrender = pyrender
+        self.width, self.height = width, height
+        self.renderer = pyrender.OffscreenRenderer(width, height)
+
+    def render(
+        self, mesh, intrinsics: np.ndarray, extrinsics: np.ndarray, table_size: float = 1.0
+    ) -> np.ndarray:
+        """Depth images of ``mesh`` on the table.
+
+        Parameters
+        ----------
+        mesh : trimesh.Trimesh, world frame
+        intrinsics : (n, 3, 3) float64, pixels
+        extrinsics : (n, 4, 4) float64, world-to-camera, OpenCV convention
+
+        Returns
+        -------
+        depth : (n, height, width) float32, metres along the camera z axis, 0 for no hit
+        """
+        import trimesh
+
+        pyrender = self.pyrender
+        scene = pyrender.Scene()
+        scene.add(pyrender.Mesh.from_trimesh(mesh, smooth=False))
+        table = trimesh.creation.box((table_size, table_size, 0.02))
+        table.apply_translation([0, 0, -0.01])
+        scene.add(pyrender.Mesh.from_trimesh(table, smooth=False))
+        depth = np.empty((len(extrinsics), self.height, self.width), np.float32)
+        # OpenCV camera axes (x right, y down, z forward) to OpenGL's (x right, y up, z back).
+        flip = np.diag([1.0, -1.0, -1.0, 1.0])
+        node = None
+        for i, (K, E) in enumerate(zip(intrinsics, extrinsics)):
+            # pyrender measures the principal point from pixel edges, ours is at pixel
+            # centres: +0.5 in u. In v a further half pixel is needed: measured, silhouettes
+            # otherwise land half a pixel high (tests/test_rendering.py checks both).
+            camera = pyrender.IntrinsicsCamera(
+                K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 1.0, znear=0.05, zfar=5.0
+            )
+            pose = np.linalg.inv(E) @ flip
+            if node is not None:
+                scene.remove_node(node)
+            node = scene.add(camera, pose=pose)
+            depth[i] = self.renderer.render(scene, flags=pyrender.RenderFlags.DEPTH_ONLY)
+        return depth
+
+    def close(self) -> None:
+        self.renderer.delete()
+
+
+_RENDERERS: dict[tuple[int, int], DepthRenderer] = {}
+
+
+def renderer_for(width: int, height: int) -> DepthRenderer:
+    """This process's renderer for an image size, created on first use."""
+    if (width, height) not in _RENDERERS:
+        _RENDERERS[(width, height)] = DepthRenderer(width, height)
+    return _RENDERERS[(width, height)]

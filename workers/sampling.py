@@ -1,0 +1,122 @@
+"""Dense planar grasp candidates (the paper's §4.1-4.2): a centre grid times an angle set.
+
+Centres lie on a grid over the object's xy bounding box extended by the gripper's maximum
+opening (half on each side); a candidate is kept when its closing segment meets the box.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SamplingParams:
+    grid_step: float = 0.005  # m between neighbouring centres
+    n_angles: int = 20  # uniformly over [-pi/2, pi/2)
+    depth: float = 0.10  # m below the object's top for the grasp plane
+    plane_clearance: float = 0.015  # m, lowest grasp plane above the table
+
+    def __post_init__(self) -> None:
+        if self.grid_step <= 0:
+            raise ValueError(f"grid step must be positive, got {self.grid_step}")
+        if self.n_angles < 1:
+            raise ValueError(f"need at least one angle, got {self.n_angles}")
+
+
+@dataclass
+class Candidates:
+    """Planar grasp candidates of one object.
+
+    Attributes
+    ----------
+    centers : (n, 3) float64, metres, world frame; z is the grasp plane height
+    phis : (n,) float64, radians in [-pi/2, pi/2), axis from world +x towards +y
+    """
+
+    centers: np.ndarray
+    phis: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.phis)
+
+    @property
+    def axes(self) -> np.ndarray:
+        """(n, 3) float64, unit closing axes in the world frame."""
+        return np.stack([np.cos(self.phis), np.sin(self.phis), np.zeros_like(self.phis)], axis=1)
+
+
+def angle_set(n_angles: int) -> np.ndarray:
+    """(n_angles,) float64, radians: -pi/2 + k pi / n_angles."""
+    return -np.pi / 2 + np.arange(n_angles) * (np.pi / n_angles)
+
+
+def grasp_height(top: float, params: SamplingParams) -> float:
+    """Grasp plane height: ``depth`` below the top, but never below the clearance."""
+    return max(top - params.depth, params.plane_clearance)
+
+
+def segments_meet_box(
+    starts: np.ndarray, ends: np.ndarray, box_min: np.ndarray, box_max: np.ndarray
+) -> np.ndarray:
+    """Whether 2-D segments meet an axis-aligned box (slab clipping, vectorised).
+
+    Parameters
+    ----------
+    starts, ends : (n, 2) float64, segment end points
+    box_min, box_max : (2,) float64, box corners
+
+    Returns
+    -------
+    meets : (n,) bool
+    """
+    direction = ends - starts
+    t_low = np.zeros(len(starts))
+    t_high = np.ones(len(starts))
+    inside = np.ones(len(starts), dtype=bool)
+    for axis in range(2):
+        d = direction[:, axis]
+        s = starts[:, axis]
+        parallel = np.abs(d) < 1e-12
+        inside &= ~parallel | ((s >= box_min[axis]) & (s <= box_max[axis]))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1 = (box_min[axis] - s) / d
+            t2 = (box_max[axis] - s) / d
+        near = np.where(parallel, -np.inf, np.minimum(t1, t2))
+        far = np.where(parallel, np.inf, np.maximum(t1, t2))
+        t_low = np.maximum(t_low, near)
+        t_high = np.minimum(t_high, far)
+    return inside & (t_low <= t_high)
+
+
+def sample_candidates(
+    bounds: np.ndarray, max_opening: float, params: SamplingParams = SamplingParams()
+) -> Candidates:
+    """All candidates of an object with world bounds ``bounds``.
+
+    Parameters
+    ----------
+    bounds : (2, 3) float64, metres, the object's axis-aligned bounds (min, max)
+    max_opening : float, metres, the gripper's maximum opening
+
+    Returns
+    -------
+    candidates : Candidates, grid-major then angle order
+    """
+    bounds = np.asarray(bounds, dtype=np.float64)
+    box_min, box_max = bounds[0, :2], bounds[1, :2]
+    center = (box_min + box_max) / 2
+    half = (box_max - box_min) / 2 + max_opening / 2
+    # A grid symmetric about the box centre keeps candidates symmetric for symmetric shapes.
+    steps = [np.arange(-np.floor(h / params.grid_step), np.floor(h / params.grid_step) + 1) for h in half]
+    gx, gy = np.meshgrid(center[0] + steps[0] * params.grid_step, center[1] + steps[1] * params.grid_step, indexing="ij")
+    grid = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    angles = angle_set(params.n_angles)
+    xy = np.repeat(grid, len(angles), axis=0)
+    phis = np.tile(angles, len(grid))
+    half_axis = (max_opening / 2) * np.stack([np.cos(phis), np.sin(phis)], axis=1)
+    keep = segments_meet_box(xy - half_axis, xy + half_axis, box_min, box_max)
+    z = grasp_height(float(bounds[1, 2]), params)
+    centers = np.column_stack([xy[keep], np.full(int(keep.sum()), z)])
+    return Candidates(centers=centers, phis=phis[keep])
