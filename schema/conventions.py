@@ -84,7 +84,13 @@ def project_grasps(
     half_jaw = (jaw_size / 2) * across
     # The four points project together so one matrix product serves every grasp.
     stacked = np.concatenate(
-        [centers, centers - half_width, centers + half_width, centers - half_jaw, centers + half_jaw]
+        [
+            centers,
+            centers - half_width,
+            centers + half_width,
+            centers - half_jaw,
+            centers + half_jaw,
+        ]
     )
     uv, depth = project_points(stacked, intrinsics, extrinsics)
     n = len(centers)
@@ -121,6 +127,11 @@ def grasp_corners(
     across = np.stack([-np.sin(angle), np.cos(angle)], axis=-1) * (np.asarray(jaw_px) / 2)[:, None]
     center = np.stack([u, v], axis=-1)
     return np.stack(
-        [center - axis - across, center + axis - across, center + axis + across, center - axis + across],
+        [
+            center - axis - across,
+            center + axis - across,
+            center + axis + across,
+            center - axis + across,
+        ],
         axis=1,
     )

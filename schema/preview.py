@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-
 from gmd.schema.conventions import grasp_corners
 from gmd.schema.reader import ImageRecord, open_dataset
 
@@ -14,18 +13,32 @@ NEGATIVE = (220, 40, 40)
 
 
 def depth_to_gray(depth: np.ndarray) -> np.ndarray:
-    """(h, w) uint8: near is bright, far is dark, no-hit pixels black."""
+    """(h, w) uint8 of height above the table: the table dark, the object bright.
+
+    The table is the plane fitted to the image border's depth (the object is in the middle),
+    so a tilted camera's depth gradient does not drown the object.
+    """
     valid = depth > 0
     if not valid.any():
         return np.zeros(depth.shape, np.uint8)
-    near, far = np.percentile(depth[valid], [0.5, 99.5])
-    scaled = 1.0 - (depth - near) / max(far - near, 1e-6)
-    gray = (np.clip(scaled, 0, 1) * 205 + 50).astype(np.uint8)
+    rows, cols = np.indices(depth.shape)
+    border = valid & (
+        (rows < 10) | (cols < 10) | (rows >= depth.shape[0] - 10) | (cols >= depth.shape[1] - 10)
+    )
+    if border.sum() >= 3:
+        design = np.column_stack([cols[border], rows[border], np.ones(border.sum())])
+        plane, *_ = np.linalg.lstsq(design, depth[border], rcond=None)
+        table = plane[0] * cols + plane[1] * rows + plane[2]
+    else:
+        table = np.full(depth.shape, depth[valid].max())
+    height = np.where(valid, table - depth, 0.0)
+    top = max(float(np.percentile(height[valid], 99.9)), 1e-3)
+    gray = (np.clip(height / top, 0, 1) * 205 + 50).astype(np.uint8)
     gray[~valid] = 0
     return gray
 
 
-def draw_record(record: ImageRecord, max_grasps: int = 60, seed: int = 0):
+def draw_record(record: ImageRecord, max_grasps: int = 25, seed: int = 0):
     """A PIL image of ``record`` with up to ``max_grasps`` grasps of each label drawn."""
     from PIL import Image, ImageDraw
 
@@ -41,8 +54,12 @@ def draw_record(record: ImageRecord, max_grasps: int = 60, seed: int = 0):
             rows = np.sort(rng.choice(rows, max_grasps, replace=False))
         if not len(rows):
             continue
-        cols = {k: table.column(k).to_numpy()[rows] for k in ("u", "v", "angle", "width_px", "jaw_px")}
-        corners = grasp_corners(cols["u"], cols["v"], cols["angle"], cols["width_px"], cols["jaw_px"])
+        cols = {
+            k: table.column(k).to_numpy()[rows] for k in ("u", "v", "angle", "width_px", "jaw_px")
+        }
+        corners = grasp_corners(
+            cols["u"], cols["v"], cols["angle"], cols["width_px"], cols["jaw_px"]
+        )
         for rectangle in corners:
             points = [tuple(p) for p in rectangle]
             draw.line([*points, points[0]], fill=color, width=2)
@@ -50,7 +67,7 @@ def draw_record(record: ImageRecord, max_grasps: int = 60, seed: int = 0):
 
 
 def draw_preview(
-    dataset: str, out: Path | str, image: int | None = None, max_grasps: int = 60
+    dataset: str, out: Path | str, image: int | None = None, max_grasps: int = 25
 ) -> Path:
     """Write a PNG of one image of ``dataset`` with its grasps; returns its path.
 

@@ -15,7 +15,6 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-
 from gmd.schema.tables import GRASPS_SCHEMA, OBJECTS_SCHEMA, SCHEMA_VERSION
 
 
@@ -92,7 +91,9 @@ class Dataset:
         tables = []
         for sid in shard_ids:
             table = pq.read_table(self._path(sid, name), filesystem=self.fs, schema=schema)
-            tables.append(table.append_column("shard_id", pa.array([sid] * len(table), pa.string())))
+            tables.append(
+                table.append_column("shard_id", pa.array([sid] * len(table), pa.string()))
+            )
         if not tables:
             return schema.empty_table().append_column("shard_id", pa.array([], pa.string()))
         return pa.concat_tables(tables)

@@ -7,7 +7,6 @@ the schema metadata of every file, so a reader can check what it opens.
 from __future__ import annotations
 
 import pyarrow as pa
-
 from gmd.schema.metrics import METRIC_NAMES
 
 SCHEMA_VERSION = "1.0"
@@ -25,7 +24,7 @@ def _field(name: str, dtype: pa.DataType, unit: str, meaning: str, nullable: boo
 _GRASP_FIELDS = [
     _field("image_id", pa.int32(), "", "index of the image in this shard's images.zarr"),
     _field("object_id", pa.string(), "", "object id, a row of objects.parquet"),
-    _field("candidate_id", pa.int64(), "", "index of the candidate among the object's samples"),
+    _field("candidate_id", pa.int64(), "", "the object's first sampled candidate of this grasp"),
     _field("u", pa.float32(), "px", "grasp centre, image column"),
     _field("v", pa.float32(), "px", "grasp centre, image row"),
     _field("angle", pa.float32(), "rad", "grasp axis from +u towards +v, in [-pi/2, pi/2)"),
@@ -45,7 +44,9 @@ _GRASP_FIELDS = [
 GRASPS_SCHEMA = pa.schema(
     _GRASP_FIELDS
     + [
-        _field(name, pa.float64(), "see docs/metrics.md", f"metric {name}; null = not computed", True)
+        _field(
+            name, pa.float64(), "see docs/metrics.md", f"metric {name}; null = not computed", True
+        )
         for name in METRIC_NAMES
     ],
     metadata={"schema_version": SCHEMA_VERSION, "table": "grasps"},
@@ -62,6 +63,7 @@ OBJECTS_SCHEMA = pa.schema(
         _field("status", pa.string(), "", "/".join(OBJECT_STATUSES)),
         _field("error", pa.string(), "", "why it failed; null when ok", True),
         _field("n_candidates", pa.int64(), "", "candidates sampled", True),
+        _field("n_unique", pa.int64(), "", "distinct grasps after centring on contacts", True),
         _field("n_positive", pa.int64(), "", "positive grasps kept", True),
         _field("n_negative", pa.int64(), "", "negative grasps kept", True),
         _field("n_trials", pa.int64(), "", "physics trials run", True),

@@ -20,7 +20,9 @@ def _run_parser(commands) -> None:
     )
     run.add_argument("corpus", nargs="?", help="directory of meshes/URDFs, or a manifest file")
     run.add_argument("--demo", action="store_true", help="use the bundled pybullet_data demo set")
-    run.add_argument("--out", default=DEFAULT_OUT, help=f"dataset directory (default {DEFAULT_OUT})")
+    run.add_argument(
+        "--out", default=DEFAULT_OUT, help=f"dataset directory (default {DEFAULT_OUT})"
+    )
     run.add_argument("--workers", type=int, default=None, help="local Ray CPUs (default: all)")
     run.add_argument("--address", default=None, help="existing Ray cluster, e.g. ray://head:10001")
     run.add_argument("--shard-size", type=int, default=4, help="objects per shard (default 4)")
@@ -45,8 +47,10 @@ def _preview_parser(commands) -> None:
     )
     preview.add_argument("dataset", help="dataset directory or fsspec URL")
     preview.add_argument("--out", default="preview.png", help="PNG to write")
-    preview.add_argument("--image", type=int, default=None, help="image number (default: the first with grasps)")
-    preview.add_argument("--max-grasps", type=int, default=60, help="grasps drawn per label")
+    preview.add_argument(
+        "--image", type=int, default=None, help="image number (default: the first with grasps)"
+    )
+    preview.add_argument("--max-grasps", type=int, default=25, help="grasps drawn per label")
     preview.set_defaults(handler=_cmd_preview)
 
 
@@ -58,7 +62,9 @@ def _params_from_args(args):
     from gmd.workers.sampling import SamplingParams
 
     if args.gripper not in PRESETS:
-        raise ValueError(f"unknown gripper preset {args.gripper!r}; choose from {', '.join(PRESETS)}")
+        raise ValueError(
+            f"unknown gripper preset {args.gripper!r}; choose from {', '.join(PRESETS)}"
+        )
     return JobParams(
         gripper=PRESETS[args.gripper],
         sampling=SamplingParams(grid_step=args.grid_step, n_angles=args.angles),
@@ -72,10 +78,9 @@ def _params_from_args(args):
 
 
 def _cmd_run(args) -> int:
-    from tqdm import tqdm
-
     from gmd.services.coordinator import run_job
     from gmd.workers.corpus import demo_corpus, discover_corpus
+    from tqdm import tqdm
 
     if args.demo == bool(args.corpus):
         raise ValueError("give a CORPUS path or --demo (one of them)")
@@ -151,7 +156,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.handler(args)
     except KeyboardInterrupt:
-        print("interrupted; committed shards are kept, run the same command to resume", file=sys.stderr)
+        print(
+            "interrupted; committed shards are kept, run the same command to resume",
+            file=sys.stderr,
+        )
         return 130
     except (ValueError, FileNotFoundError, FileExistsError, LookupError) as error:
         # User errors get one line, not a traceback.

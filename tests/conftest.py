@@ -16,7 +16,9 @@ def ray_session():
     import ray
 
     ray.init(
-        num_cpus=2, include_dashboard=False, log_to_driver=False,
+        num_cpus=2,
+        include_dashboard=False,
+        log_to_driver=False,
         object_store_memory=200 * 1024 * 1024,
     )
     yield ray

@@ -1,7 +1,6 @@
 import numpy as np
 import pytest
-
-from gmd.workers.contacts import compute_contacts, ray_backend
+from gmd.workers.contacts import centre_on_contacts, compute_contacts, ray_backend
 from gmd.workers.gripper import GripperSpec
 from gmd.workers.sampling import Candidates
 
@@ -65,3 +64,36 @@ def test_no_contact_for_grasps_that_miss_or_do_not_fit():
     assert np.isnan(miss.metrics["grasp_width"]).all()
     wide = compute_contacts(box_on_table((0.12, 0.03, 0.05)), _at_center([0.0]), gripper)
     assert wide.metrics["contact_found"].tolist() == [0.0]
+
+
+def test_grasps_are_centred_on_their_contacts_and_duplicates_merged():
+    box = box_on_table(SIZE)
+    gripper = GripperSpec()
+    offsets = [(-0.02, 0.0), (0.0, 0.0), (0.02, 0.0), (0.0, 0.01), (0.3, 0.0)]
+    centers = np.array([[dx, dy, Z] for dx, dy in offsets])
+    sampled = Candidates(centers=centers, phis=np.zeros(len(offsets)))
+    contacts = compute_contacts(box, sampled, gripper)
+    grasps, centred, source = centre_on_contacts(box, sampled, contacts, gripper)
+    # The three centres on the x axis reach the same contacts: one grasp, at the middle.
+    assert source.tolist() == [0, 3, 4]
+    assert grasps.centers[0] == pytest.approx([0.0, 0.0, Z], abs=1e-9)
+    assert grasps.centers[1] == pytest.approx([0.0, 0.01, Z], abs=1e-9)
+    # A grasp without contacts keeps its sampled centre.
+    assert grasps.centers[2] == pytest.approx([0.3, 0.0, Z])
+    assert centred.metrics["grasp_width"][:2] == pytest.approx([0.04, 0.04], abs=1e-6)
+
+
+def test_a_centred_grasp_that_would_reach_another_surface_keeps_its_centre():
+    import trimesh
+
+    # Two slabs 30 mm apart: a closing line through the left slab from far left reaches
+    # it alone, but centred on it the right jaw would start beyond the right slab's face.
+    left = trimesh.creation.box((0.01, 0.05, 0.05))
+    left.apply_translation([-0.02, 0.0, 0.025])
+    right = left.copy().apply_translation([0.04, 0.0, 0.0])
+    mesh = trimesh.util.concatenate([left, right])
+    sampled = Candidates(centers=np.array([[-0.045, 0.0, Z]]), phis=np.zeros(1))
+    contacts = compute_contacts(mesh, sampled, GripperSpec())
+    assert contacts.metrics["grasp_width"][0] == pytest.approx(0.01, abs=1e-6)
+    grasps, _, _ = centre_on_contacts(mesh, sampled, contacts, GripperSpec())
+    assert grasps.centers[0] == pytest.approx([-0.045, 0.0, Z])

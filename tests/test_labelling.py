@@ -1,5 +1,4 @@
 import numpy as np
-
 from gmd.evaluator.labelling import balance, provisional_labels
 
 

@@ -1,7 +1,6 @@
 import numpy as np
 import pytest
 import trimesh
-
 from gmd.schema.conventions import project_points
 from gmd.workers.rendering import (
     CameraParams,

@@ -1,6 +1,5 @@
 import numpy as np
 import pytest
-
 from gmd.workers.sampling import (
     SamplingParams,
     angle_set,

@@ -10,7 +10,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
 from gmd.schema.metrics import METRIC_GROUPS
 from gmd.workers.gripper import GripperSpec
 from gmd.workers.sampling import Candidates
@@ -115,3 +114,47 @@ def compute_contacts(mesh, candidates: Candidates, gripper: GripperSpec) -> Cont
     points[~found] = np.nan
     normals[~found] = np.nan
     return ContactResult(metrics=metrics, points=points, normals=normals)
+
+
+def centre_on_contacts(
+    mesh, candidates: Candidates, contacts: ContactResult, gripper: GripperSpec
+) -> tuple[Candidates, ContactResult, np.ndarray]:
+    """Move each grasp with contacts to their midpoint and merge the duplicates this makes.
+
+    A sampled centre is only where the closing line was chosen; the grasp a gripper makes
+    is centred between the contacts, and every centre along the same line that reaches the
+    same contacts is the same grasp. Centring makes the annotated rectangle cover the
+    contacts, lets both fingers touch at once in the trial (no pushing), and lets one
+    computation serve all the duplicates. A centred grasp whose jaws would now reach other
+    surfaces first (a cavity, a second part) keeps its sampled centre.
+
+    Returns
+    -------
+    grasps : Candidates, the merged set, in the order of their first sampled candidate
+    contacts : ContactResult of ``grasps``
+    source : (m,) int64, index into ``candidates`` of each grasp's first sampled candidate
+    """
+    found = contacts.metrics["contact_found"] == 1
+    centers = candidates.centers.copy()
+    midpoints = contacts.points[found].mean(axis=1)
+    centers[found, :2] = midpoints[:, :2]
+    moved = Candidates(centers=centers[found], phis=candidates.phis[found])
+    recomputed = compute_contacts(mesh, moved, gripper)
+    with np.errstate(invalid="ignore"):
+        same = (recomputed.metrics["contact_found"] == 1) & np.all(
+            np.abs(recomputed.points - contacts.points[found]) < 1e-6, axis=(1, 2)
+        )
+    keep_moved = np.flatnonzero(found)[same]
+    centers = candidates.centers.copy()
+    centers[keep_moved] = moved.centers[same]
+    # Merge grasps that are now identical: same centre (to 0.1 mm) and same angle.
+    key = np.column_stack(
+        [np.round(centers[:, :2] / 1e-4), np.round(candidates.phis / 1e-9)]
+    ).astype(np.int64)
+    _, first = np.unique(key, axis=0, return_index=True)
+    source = np.sort(first)
+    grasps = Candidates(centers=centers[source], phis=candidates.phis[source])
+    metrics = {name: values[source].copy() for name, values in contacts.metrics.items()}
+    points, normals = contacts.points[source].copy(), contacts.normals[source].copy()
+    # Moved grasps keep the contacts they were moved for; the recomputed ones are identical.
+    return grasps, ContactResult(metrics, points, normals), source

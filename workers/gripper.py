@@ -79,7 +79,8 @@ def gripper_urdf(spec: GripperSpec) -> str:
         inertial_origin = f'<origin xyz="0 0 {inertial_z}" rpy="0 0 0"/>'
         return (
             f'<link name="{name}"><inertial>{inertial_origin}<mass value="{mass}"/>'
-            f'<inertia ixx="{inertia[0]}" iyy="{inertia[1]}" izz="{inertia[2]}" ixy="0" ixz="0" iyz="0"/>'
+            f'<inertia ixx="{inertia[0]}" iyy="{inertia[1]}" izz="{inertia[2]}"'
+            ' ixy="0" ixz="0" iyz="0"/>'
             f"</inertial><visual>{origin}{geometry}</visual>"
             f"<collision>{origin}{geometry}</collision></link>"
         )
@@ -87,7 +88,8 @@ def gripper_urdf(spec: GripperSpec) -> str:
     def finger_joint(name: str, sign: int) -> str:
         # Joint position 0 is fully open; positive positions close the finger.
         return (
-            f'<joint name="{name}_joint" type="prismatic"><parent link="palm"/><child link="{name}"/>'
+            f'<joint name="{name}_joint" type="prismatic">'
+            f'<parent link="palm"/><child link="{name}"/>'
             f'<origin xyz="{-sign * (half_open + t / 2)} 0 0" rpy="0 0 0"/><axis xyz="{sign} 0 0"/>'
             f'<limit lower="0" upper="{half_open}" effort="{spec.force_limit}" velocity="0.2"/>'
             "</joint>"

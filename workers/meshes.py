@@ -30,7 +30,7 @@ class LoadLimits:
 
 @dataclass
 class LoadedMesh:
-    mesh: "trimesh.Trimesh"  # noqa: F821 - imported lazily
+    mesh: trimesh.Trimesh  # noqa: F821 - imported lazily
     source: str
     content_hash: str
     urdf_scale: np.ndarray
@@ -61,7 +61,9 @@ def _urdf_mesh(path: Path) -> tuple[Path, np.ndarray]:
                 raise MeshRejected(f"URDF mesh path {filename!r} leaves the URDF's folder")
             scale = np.array([float(s) for s in (mesh.get("scale") or "1 1 1").split()])
             if scale.shape != (3,) or not np.all(np.isfinite(scale)) or np.any(scale <= 0):
-                raise MeshRejected(f"URDF mesh scale {mesh.get('scale')!r} is not 3 positive numbers")
+                raise MeshRejected(
+                    f"URDF mesh scale {mesh.get('scale')!r} is not 3 positive numbers"
+                )
             return mesh_path, scale
     raise MeshRejected("URDF has no mesh geometry")
 

@@ -11,7 +11,6 @@ import tempfile
 from dataclasses import dataclass
 
 import numpy as np
-
 from gmd.workers.gripper import GripperSpec, gripper_urdf
 
 TIME_STEP = 1.0 / 240.0
@@ -94,7 +93,14 @@ class PhysicsWorld:
                 self.hand, link, lateralFriction=gripper.friction, physicsClientId=self.client
             )
         self.constraint = p.createConstraint(
-            self.hand, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], [0, 0, 2],
+            self.hand,
+            -1,
+            -1,
+            -1,
+            p.JOINT_FIXED,
+            [0, 0, 0],
+            [0, 0, 0],
+            [0, 0, 2],
             physicsClientId=self.client,
         )
         self.object: int | None = None
@@ -168,7 +174,9 @@ class PhysicsWorld:
     def _park_hand(self) -> None:
         p, c = self.p, self.client
         p.resetBasePositionAndOrientation(self.hand, [0, 0, 2], [0, 0, 0, 1], physicsClientId=c)
-        p.changeConstraint(self.constraint, [0, 0, 2], [0, 0, 0, 1], maxForce=1e4, physicsClientId=c)
+        p.changeConstraint(
+            self.constraint, [0, 0, 2], [0, 0, 0, 1], maxForce=1e4, physicsClientId=c
+        )
         for joint in self.fingers:
             p.resetJointState(self.hand, joint, 0.0, physicsClientId=c)
 
@@ -191,7 +199,7 @@ class PhysicsWorld:
         if self.object is None:
             raise RuntimeError("load_object must be called before run_trials")
         results = {name: np.full(len(centers), np.nan) for name in TRIAL_METRICS}
-        for i, (center, phi) in enumerate(zip(np.asarray(centers), np.asarray(phis))):
+        for i, (center, phi) in enumerate(zip(np.asarray(centers), np.asarray(phis), strict=True)):
             for name, value in self._trial(center, float(phi), params).items():
                 results[name][i] = value
         return results
@@ -207,14 +215,21 @@ class PhysicsWorld:
         for joint in self.fingers:
             p.resetJointState(hand, joint, 0.0, physicsClientId=c)
             p.setJointMotorControl2(
-                hand, joint, p.POSITION_CONTROL, targetPosition=0.0, force=spec.force_limit * 5,
+                hand,
+                joint,
+                p.POSITION_CONTROL,
+                targetPosition=0.0,
+                force=spec.force_limit * 5,
                 physicsClientId=c,
             )
         table_force = 0.0
 
         def move_to(z: float) -> None:
             p.changeConstraint(
-                self.constraint, [center[0], center[1], z], orientation, maxForce=1e4,
+                self.constraint,
+                [center[0], center[1], z],
+                orientation,
+                maxForce=1e4,
                 physicsClientId=c,
             )
 
@@ -231,8 +246,12 @@ class PhysicsWorld:
         # Close under the force limit: velocity control stalls at force_limit on contact.
         for joint in self.fingers:
             p.setJointMotorControl2(
-                hand, joint, p.VELOCITY_CONTROL, targetVelocity=params.close_speed,
-                force=spec.force_limit, physicsClientId=c,
+                hand,
+                joint,
+                p.VELOCITY_CONTROL,
+                targetVelocity=params.close_speed,
+                force=spec.force_limit,
+                physicsClientId=c,
             )
         for _ in range(params.close_steps):
             step()
@@ -241,9 +260,7 @@ class PhysicsWorld:
         hand_closed = p.getBasePositionAndOrientation(hand, physicsClientId=c)
         closed = [p.getJointState(hand, j, physicsClientId=c)[0] for j in self.fingers]
         final_width = spec.max_opening - sum(closed)
-        relative_closed = p.multiplyTransforms(
-            *p.invertTransform(*hand_closed), *object_closed
-        )
+        relative_closed = p.multiplyTransforms(*p.invertTransform(*hand_closed), *object_closed)
         # Lift, then hold still.
         for k in range(1, params.lift_steps + 1):
             move_to(center[2] + params.lift_height * k / params.lift_steps)

@@ -17,13 +17,12 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-
 from gmd.evaluator.labelling import balance, provisional_labels
 from gmd.schema.conventions import project_grasps, wrap_angle
 from gmd.schema.metrics import METRIC_NAMES
 from gmd.schema.tables import GRASPS_SCHEMA, OBJECTS_SCHEMA
 from gmd.schema.writer import new_temp_shard, write_shard_files
-from gmd.workers.contacts import compute_contacts
+from gmd.workers.contacts import centre_on_contacts, compute_contacts
 from gmd.workers.corpus import CorpusEntry
 from gmd.workers.gripper import GripperSpec
 from gmd.workers.meshes import LoadLimits, MeshRejected, load_mesh
@@ -118,9 +117,10 @@ def _annotate(
     prepared = prepare_object(loaded, gripper, params.prepare, cache_dir)
     row.update(scale=prepared.scale, pose=prepared.pose.ravel().tolist(), mass=prepared.mass)
 
-    candidates = sample_candidates(prepared.mesh.bounds, gripper.max_opening, params.sampling)
+    sampled = sample_candidates(prepared.mesh.bounds, gripper.max_opening, params.sampling)
+    contacts = compute_contacts(prepared.mesh, sampled, gripper)
+    candidates, contacts, sampled_id = centre_on_contacts(prepared.mesh, sampled, contacts, gripper)
     metrics = {name: np.full(len(candidates), np.nan) for name in METRIC_NAMES}
-    contacts = compute_contacts(prepared.mesh, candidates, gripper)
     metrics.update(contacts.metrics)
     # Trials are costly: only candidates in force closure can pass the provisional rule.
     in_closure = np.flatnonzero(metrics["force_closure"] == 1)
@@ -135,7 +135,8 @@ def _annotate(
     labels, rejected_by = provisional_labels(metrics)
     keep = balance(labels, rejected_by, rng)
     row.update(
-        n_candidates=len(candidates),
+        n_candidates=len(sampled),
+        n_unique=len(candidates),
         n_positive=int(labels[keep].sum()),
         n_negative=int(len(keep) - labels[keep].sum()),
         n_trials=len(in_closure),
@@ -156,7 +157,7 @@ def _annotate(
         )
         per_image = {
             "image_id": np.full(len(keep), image, np.int32),
-            "candidate_id": keep,
+            "candidate_id": sampled_id[keep],
             **{k: projected[k] for k in ("u", "v", "angle", "width_px", "jaw_px")},
             "x": centers[:, 0],
             "y": centers[:, 1],
@@ -231,8 +232,15 @@ def process_shard(
         "shard_id": shard_id,
         "temp_dir": str(temp_dir),
         "counts": counts,
-        "objects": [{"object_id": r.row["object_id"], "status": r.row["status"],
-                     "error": r.row.get("error"), "seconds": r.row["seconds"]} for r in results],
+        "objects": [
+            {
+                "object_id": r.row["object_id"],
+                "status": r.row["status"],
+                "error": r.row.get("error"),
+                "seconds": r.row["seconds"],
+            }
+            for r in results
+        ],
     }
 
 

@@ -18,7 +18,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-
 from gmd.workers.gripper import GripperSpec
 from gmd.workers.meshes import LoadedMesh, MeshRejected
 
@@ -50,7 +49,7 @@ class PreparedObject:
     collision_path : str, OBJ of convex parts in a frame centred on the centre of mass
     """
 
-    mesh: "trimesh.Trimesh"  # noqa: F821
+    mesh: trimesh.Trimesh  # noqa: F821
     scale: float
     pose: np.ndarray
     mass: float
@@ -129,7 +128,6 @@ def prepare_object(
         when the object cannot be made to rest on the table.
     """
     import trimesh
-
     from gmd.workers.physics import world_for
 
     cache_dir = Path(cache_dir) if cache_dir else default_cache_dir()

@@ -96,7 +96,7 @@ class DepthRenderer:
     def __init__(self, width: int, height: int):
         if not hasattr(np, "infty"):
             # pyrender 0.1.45 still reads the alias numpy 2 removed (Mesh.bounds).
-            np.infty = np.inf
+            np.inf = np.inf
         try:
             import pyrender
         except ImportError as error:
@@ -132,7 +132,7 @@ class DepthRenderer:
         # OpenCV camera axes (x right, y down, z forward) to OpenGL's (x right, y up, z back).
         flip = np.diag([1.0, -1.0, -1.0, 1.0])
         node = None
-        for i, (K, E) in enumerate(zip(intrinsics, extrinsics)):
+        for i, (K, E) in enumerate(zip(intrinsics, extrinsics, strict=True)):
             # pyrender measures the principal point from pixel edges, ours is at pixel
             # centres: +0.5 in u. In v a further half pixel is needed: measured, silhouettes
             # otherwise land half a pixel high (tests/test_rendering.py checks both).

@@ -109,8 +109,14 @@ def sample_candidates(
     center = (box_min + box_max) / 2
     half = (box_max - box_min) / 2 + max_opening / 2
     # A grid symmetric about the box centre keeps candidates symmetric for symmetric shapes.
-    steps = [np.arange(-np.floor(h / params.grid_step), np.floor(h / params.grid_step) + 1) for h in half]
-    gx, gy = np.meshgrid(center[0] + steps[0] * params.grid_step, center[1] + steps[1] * params.grid_step, indexing="ij")
+    steps = [
+        np.arange(-np.floor(h / params.grid_step), np.floor(h / params.grid_step) + 1) for h in half
+    ]
+    gx, gy = np.meshgrid(
+        center[0] + steps[0] * params.grid_step,
+        center[1] + steps[1] * params.grid_step,
+        indexing="ij",
+    )
     grid = np.stack([gx.ravel(), gy.ravel()], axis=1)
     angles = angle_set(params.n_angles)
     xy = np.repeat(grid, len(angles), axis=0)

@@ -1,0 +1,47 @@
+import json
+from pathlib import Path
+
+import pytest
+from gmd.workers.corpus import CorpusError, demo_corpus, discover_corpus
+
+from .conftest import box_on_table
+
+
+def test_directory_corpus_lists_meshes_and_urdfs_but_not_urdf_parts(tmp_path):
+    box_on_table().export(tmp_path / "a.stl")
+    (tmp_path / "sub").mkdir()
+    box_on_table().export(tmp_path / "sub" / "part.obj")
+    (tmp_path / "sub" / "thing.urdf").write_text(
+        '<robot name="t"><link name="l"><visual><geometry><mesh filename="part.obj"/>'
+        "</geometry></visual></link></robot>"
+    )
+    (tmp_path / "notes.txt").write_text("not a mesh")
+    entries = discover_corpus(tmp_path)
+    assert [e.object_id for e in entries] == ["a.stl", "sub/thing.urdf"]
+
+
+def test_manifest_corpus_in_text_and_json(tmp_path):
+    box_on_table().export(tmp_path / "a.stl")
+    box_on_table().export(tmp_path / "b.obj")
+    (tmp_path / "list.txt").write_text("# two boxes\na.stl\n\nb.obj  # second\na.stl\n")
+    assert [e.object_id for e in discover_corpus(tmp_path / "list.txt")] == ["a.stl", "b.obj"]
+    (tmp_path / "list.json").write_text(json.dumps(["b.obj"]))
+    entries = discover_corpus(tmp_path / "list.json")
+    assert [Path(e.path) for e in entries] == [(tmp_path / "b.obj").resolve()]
+    (tmp_path / "bad.json").write_text('{"not": "a list"}')
+    with pytest.raises(CorpusError, match="JSON list"):
+        discover_corpus(tmp_path / "bad.json")
+
+
+def test_missing_or_empty_corpus_is_an_error(tmp_path):
+    with pytest.raises(CorpusError, match="not found"):
+        discover_corpus(tmp_path / "nowhere")
+    with pytest.raises(CorpusError, match="no meshes"):
+        discover_corpus(tmp_path)
+
+
+def test_demo_corpus_files_ship_with_pybullet_data():
+    entries = demo_corpus()
+    assert len(entries) >= 10
+    assert all(Path(e.path).is_file() for e in entries)
+    assert len({e.object_id for e in entries}) == len(entries)

@@ -1,0 +1,107 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from gmd.schema import open_dataset
+from gmd.services.cli import main
+
+from .conftest import box_on_table
+
+QUICK = ["--grid-step", "0.01", "--angles", "8", "--views", "2", "--image-size", "160"]
+
+
+def _run(capsys, *args):
+    code = main(["run", *args, "--no-progress"])
+    captured = capsys.readouterr()
+    return code, json.loads(captured.out) if code in (0, 1) else None, captured.err
+
+
+def test_demo_run_gives_positives_negatives_images_and_a_preview(ray_session, tmp_path, capsys):
+    out = tmp_path / "demo"
+    code, summary, _ = _run(
+        capsys, "--demo", "--limit", "3", "--shard-size", "2", "--out", str(out), *QUICK
+    )
+    assert code == 0
+    assert summary["objects"] == 3 and summary["failed"] == 0
+    assert summary["positives"] > 0 and summary["negatives"] > 0
+    assert (out / "preview.png").stat().st_size > 0
+    ds = open_dataset(str(out))
+    assert ds.shard_ids == ["shard-00000", "shard-00001"]
+    grasps = ds.grasps()
+    labels = grasps.column("label").to_numpy()
+    assert labels.sum() == summary["positives"]
+    # Balanced per object: as many negatives as positives wherever there are enough.
+    objects = ds.objects()
+    assert (
+        objects.column("n_positive").to_numpy() >= objects.column("n_negative").to_numpy()
+    ).all()
+    assert set(grasps.column("stage").to_pylist()) == {"provisional"}
+    # Every positive is in force closure and succeeded in simulation; trial metrics are
+    # null exactly where no trial was run.
+    positive = grasps.filter(grasps.column("label").to_numpy() == 1)
+    assert set(positive.column("force_closure").to_pylist()) == {1.0}
+    assert set(positive.column("sim_success").to_pylist()) == {1.0}
+    no_closure = grasps.filter(grasps.column("force_closure").to_numpy() == 0)
+    assert no_closure.column("sim_success").null_count == no_closure.num_rows
+    assert grasps.column("epsilon_quality").null_count == grasps.num_rows
+    record = next(ds.iter_images())
+    assert record.depth.shape == (160, 160)
+    # Grasps project inside the image, near where the object is (depth above the table).
+    u = record.grasps.column("u").to_numpy()
+    v = record.grasps.column("v").to_numpy()
+    assert np.all((u >= 0) & (u < 160) & (v >= 0) & (v < 160))
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["evaluator"] == {"id": "provisional"}
+    assert manifest["gripper"]["max_opening"] == 0.10
+
+    # The same command again resumes: nothing is redone, nothing duplicated.
+    code, again, _ = _run(
+        capsys, "--demo", "--limit", "3", "--shard-size", "2", "--out", str(out), *QUICK
+    )
+    assert code == 0
+    assert again["shards_committed"] == 0 and again["shards_already_committed"] == 2
+    assert open_dataset(str(out)).grasps().num_rows == grasps.num_rows
+
+
+def test_a_broken_mesh_fails_alone(ray_session, tmp_path, capsys):
+    corpus = tmp_path / "corpus"
+    corpus.mkdir()
+    box_on_table((0.04, 0.06, 0.05)).export(corpus / "box.stl")
+    (corpus / "broken.obj").write_bytes(b"\x00\xff not a mesh at all \x13" * 50)
+    (corpus / "empty.ply").write_bytes(b"")
+    out = tmp_path / "out"
+    code, summary, err = _run(capsys, str(corpus), "--out", str(out), "--shard-size", "3", *QUICK)
+    assert code == 0
+    assert summary["objects"] == 3 and summary["failed"] == 2
+    objects = {row["object_id"]: row for row in open_dataset(str(out)).objects().to_pylist()}
+    assert objects["box.stl"]["status"] == "ok" and objects["box.stl"]["n_positive"] > 0
+    assert objects["broken.obj"]["status"] == "failed" and objects["broken.obj"]["error"]
+    assert objects["empty.ply"]["error"] == "mesh file is empty"
+    assert "broken.obj" in err
+
+
+@pytest.mark.parametrize("make_corpus", ["missing", "empty"])
+def test_missing_or_empty_corpus_exits_with_one_line(tmp_path, make_corpus):
+    corpus = tmp_path / "corpus"
+    if make_corpus == "empty":
+        corpus.mkdir()
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "gmd.services.cli",
+            "run",
+            str(corpus),
+            "--out",
+            str(tmp_path / "o"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 2
+    assert len(done.stderr.strip().splitlines()) == 1
+    assert "Traceback" not in done.stderr and "corpus" in done.stderr
+    assert not (tmp_path / "o").exists()

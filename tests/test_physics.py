@@ -1,0 +1,57 @@
+import numpy as np
+import pytest
+from gmd.workers.gripper import GripperSpec
+from gmd.workers.meshes import load_mesh
+from gmd.workers.physics import TRIAL_METRICS, world_for
+from gmd.workers.preparation import PrepareParams, prepare_object
+
+SIZE = (0.04, 0.06, 0.05)
+
+
+@pytest.fixture
+def box_world(write_box, private_cache):
+    gripper = GripperSpec()
+    # target_size equal to the box's longest side keeps it at its true size.
+    loaded = load_mesh(write_box(extents=SIZE))
+    prepared = prepare_object(loaded, gripper, PrepareParams(target_size=0.06), private_cache)
+    world = world_for(gripper)
+    world.load_object(prepared.collision_path, prepared.mass, prepared.body_pose)
+    return world, prepared
+
+
+def _grasps(prepared, offsets, phis, z=0.02):
+    center = prepared.mesh.bounds.mean(axis=0)
+    centers = np.array([[center[0] + dx, center[1] + dy, z] for dx, dy in offsets])
+    return centers, np.asarray(phis, float)
+
+
+def test_box_rests_upright_at_its_size(box_world):
+    _, prepared = box_world
+    assert prepared.mesh.bounds[0, 2] == pytest.approx(0.0, abs=1e-4)
+    assert sorted(prepared.mesh.extents) == pytest.approx(sorted(SIZE), abs=1e-3)
+    # Volume 1.2e-4 m^3 at 500 kg/m^3.
+    assert prepared.mass == pytest.approx(0.06, rel=1e-3)
+
+
+def test_trial_lifts_a_box_grasped_across_its_middle_and_not_air(box_world):
+    world, prepared = box_world
+    short_axis = 0.0 if prepared.mesh.extents[0] < prepared.mesh.extents[1] else np.pi / 2
+    centers, phis = _grasps(prepared, [(0, 0), (0.15, 0.0)], [short_axis, short_axis])
+    results = world.run_trials(centers, phis)
+    assert set(results) == set(TRIAL_METRICS)
+    assert results["sim_success"].tolist() == [1.0, 0.0]
+    assert results["lift_ratio"][0] > 0.9
+    # PyBullet keeps a collision margin of about a millimetre on each side.
+    assert results["final_width"][0] == pytest.approx(min(prepared.mesh.extents[:2]), abs=0.003)
+    assert results["contact_points"][0] >= 2
+    assert results["contact_points"][1] == 0
+    assert results["lift_slip"][0] < 0.01
+
+
+def test_trials_are_deterministic_and_independent_of_order(box_world):
+    world, prepared = box_world
+    centers, phis = _grasps(prepared, [(0, 0), (0.01, 0.005), (-0.012, 0.0)], [0.0, 0.3, -0.6])
+    forward = world.run_trials(centers, phis)
+    backward = world.run_trials(centers[::-1], phis[::-1])
+    for name in TRIAL_METRICS:
+        np.testing.assert_array_equal(forward[name], backward[name][::-1], err_msg=name)
