@@ -54,6 +54,27 @@ def _preview_parser(commands) -> None:
     preview.set_defaults(handler=_cmd_preview)
 
 
+def _bench_parser(commands) -> None:
+    bench = commands.add_parser("bench", help="measure speeds; prints JSON")
+    kinds = bench.add_subparsers(dest="benchmark", required=True)
+    trials = kinds.add_parser(
+        "trials", help="per-core speed of contacts and physics trials on demo objects"
+    )
+    trials.add_argument("--objects", type=int, default=3, help="demo objects (default 3)")
+    trials.add_argument("--trials", type=int, default=200, help="trials timed per object")
+    trials.add_argument("--seed", type=int, default=0)
+    trials.set_defaults(handler=_cmd_bench_trials)
+
+
+def _cmd_bench_trials(args) -> int:
+    from gmd.services.bench import bench_trials
+
+    if args.objects < 1 or args.trials < 1:
+        raise ValueError("--objects and --trials must be at least 1")
+    print(json.dumps(bench_trials(args.objects, args.trials, args.seed), indent=2))
+    return 0
+
+
 def _params_from_args(args):
     from gmd.workers.gripper import PRESETS
     from gmd.workers.pipeline import JobParams
@@ -148,6 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True)
     _run_parser(commands)
     _preview_parser(commands)
+    _bench_parser(commands)
     return parser
 
 

@@ -105,3 +105,12 @@ def test_missing_or_empty_corpus_exits_with_one_line(tmp_path, make_corpus):
     assert len(done.stderr.strip().splitlines()) == 1
     assert "Traceback" not in done.stderr and "corpus" in done.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_bench_trials_reports_measured_rates(capsys):
+    assert main(["bench", "trials", "--objects", "1", "--trials", "5"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    (row,) = report["objects"]
+    assert row["trials_timed"] == 5 and row["trials_per_s"] > 0
+    assert row["candidates"] > row["in_force_closure"] > 0
+    assert report["ray_backend"] == "embree"
