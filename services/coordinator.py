@@ -42,6 +42,14 @@ class JobProgress:
     started: float = field(default_factory=time.monotonic)
     errors: list[dict[str, Any]] = field(default_factory=list)
 
+    def add(self, counts: dict[str, int]) -> None:
+        """Count a finished shard, from its summary or its manifest entry."""
+        self.done += counts["objects"]
+        self.failed += counts["failed"]
+        self.grasps += counts["grasps"]
+        self.positives += counts["positives"]
+        self.images += counts["images"]
+
     @property
     def elapsed(self) -> float:
         return time.monotonic() - self.started
@@ -90,13 +98,13 @@ def run_job(
     job = {"params": params.to_dict(), "objects": [e.object_id for e in entries]}
     create_dataset(out, job=job, gripper=params.gripper.to_dict(), evaluator={"id": "provisional"})
     remove_stale_temps(out)
-    committed = set(read_manifest(out)["shards"])
+    committed = read_manifest(out)["shards"]
     plan = shard_plan(entries, params.shard_size)
     progress = JobProgress(total_objects=len(entries))
-    for shard_id, members in plan:
+    for shard_id, _ in plan:
         if shard_id in committed:
             progress.shards_skipped += 1
-            progress.done += len(members)
+            progress.add(committed[shard_id])
     if on_progress:
         on_progress(progress)
 
@@ -128,12 +136,7 @@ def run_job(
                 continue
             if commit_shard(out, shard_id, Path(summary["temp_dir"]), summary["counts"]):
                 progress.shards_committed += 1
-            counts = summary["counts"]
-            progress.done += counts["objects"]
-            progress.failed += counts["failed"]
-            progress.grasps += counts["grasps"]
-            progress.positives += counts["positives"]
-            progress.images += counts["images"]
+            progress.add(summary["counts"])
             progress.errors.extend(o for o in summary["objects"] if o["status"] == "failed")
             if on_progress:
                 on_progress(progress)

@@ -62,6 +62,7 @@ def test_demo_run_gives_positives_negatives_images_and_a_preview(ray_session, tm
     )
     assert code == 0
     assert again["shards_committed"] == 0 and again["shards_already_committed"] == 2
+    assert again["grasps"] == summary["grasps"] and again["positives"] == summary["positives"]
     assert open_dataset(str(out)).grasps().num_rows == grasps.num_rows
 
 

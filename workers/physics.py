@@ -11,6 +11,7 @@ import tempfile
 from dataclasses import dataclass
 
 import numpy as np
+from gmd.schema.metrics import METRIC_GROUPS
 from gmd.workers.gripper import GripperSpec, gripper_urdf
 
 TIME_STEP = 1.0 / 240.0
@@ -28,19 +29,7 @@ class TrialParams:
     success_lift_fraction: float = 0.7  # the object must rise this share of the lift
 
 
-TRIAL_METRICS = (
-    "sim_success",
-    "lift_ratio",
-    "final_width",
-    "close_displacement",
-    "close_rotation",
-    "lift_slip",
-    "lift_rotation",
-    "contact_points",
-    "normal_force_balance",
-    "friction_utilization",
-    "table_contact_force",
-)
+TRIAL_METRICS = METRIC_GROUPS["trial"]
 
 
 def _import_pybullet():
