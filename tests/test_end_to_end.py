@@ -12,6 +12,16 @@ from .conftest import box_on_table
 QUICK = ["--grid-step", "0.01", "--angles", "8", "--views", "2", "--image-size", "160"]
 
 
+def _table_depth(record, rows, cols):
+    """Depth the table (z = 0) would have at the given pixels."""
+    K_inv = np.linalg.inv(record.intrinsics)
+    rays = K_inv @ np.stack([cols, rows, np.ones_like(cols)]).astype(float)
+    camera_to_world = np.linalg.inv(record.extrinsics)
+    directions = camera_to_world[:3, :3] @ rays
+    origin_z = camera_to_world[2, 3]
+    return -origin_z / directions[2]  # camera-z depth, since rays have unit z
+
+
 def _run(capsys, *args):
     code = main(["run", *args, "--no-progress"])
     captured = capsys.readouterr()
@@ -46,12 +56,20 @@ def test_demo_run_gives_positives_negatives_images_and_a_preview(ray_session, tm
     no_closure = grasps.filter(grasps.column("force_closure").to_numpy() == 0)
     assert no_closure.column("sim_success").null_count == no_closure.num_rows
     assert grasps.column("epsilon_quality").null_count == grasps.num_rows
-    record = next(ds.iter_images())
-    assert record.depth.shape == (160, 160)
-    # Grasps project inside the image, near where the object is (depth above the table).
-    u = record.grasps.column("u").to_numpy()
-    v = record.grasps.column("v").to_numpy()
-    assert np.all((u >= 0) & (u < 160) & (v >= 0) & (v < 160))
+    on_object = []
+    for record in ds.iter_images():
+        assert record.depth.shape == (160, 160)
+        u = record.grasps.column("u").to_numpy()
+        v = record.grasps.column("v").to_numpy()
+        assert np.all((u >= 0) & (u < 160) & (v >= 0) & (v < 160))
+        # Rendering and projection agree: a positive grasp's centre is (nearly always) a
+        # pixel that shows the object, i.e. nearer to the camera than the table there.
+        positive = record.grasps.column("label").to_numpy() == 1
+        centre_depth = record.grasps.column("z").to_numpy()[positive]
+        rows, cols = np.round(v[positive]).astype(int), np.round(u[positive]).astype(int)
+        table = _table_depth(record, rows, cols)
+        on_object.extend(record.depth[rows, cols] < table - 0.5 * centre_depth)
+    assert np.mean(on_object) > 0.9
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["evaluator"] == {"id": "provisional"}
     assert manifest["gripper"]["max_opening"] == 0.10
