@@ -112,7 +112,9 @@ def load_mesh(path: str | Path, limits: LoadLimits = LoadLimits()) -> LoadedMesh
     if extent < limits.min_extent:
         raise MeshRejected(f"mesh is {extent:.3g} m across, smaller than {limits.min_extent} m")
     try:
-        hull_volume = float(mesh.convex_hull.volume)
+        # A flat mesh has zero volume; trimesh then divides by it for the centre of mass.
+        with np.errstate(divide="ignore", invalid="ignore"):
+            hull_volume = float(mesh.convex_hull.volume)
     except Exception:  # qhull fails on flat and collinear inputs
         hull_volume = 0.0
     if hull_volume < (limits.min_extent**3):

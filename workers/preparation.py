@@ -60,6 +60,7 @@ class PreparedObject:
 
 
 def default_cache_dir() -> Path:
+    """``$GMD_CACHE_DIR/prepared``, by default ``~/.cache/gmd/prepared``."""
     return Path(os.environ.get("GMD_CACHE_DIR", Path.home() / ".cache" / "gmd")) / "prepared"
 
 
@@ -122,6 +123,9 @@ def prepare_object(
 ) -> PreparedObject:
     """Normalise ``loaded`` into a resting, graspable object; reuse a cached result.
 
+    ``cache_dir`` is the cache root (results go under its ``prepared/``); by default
+    ``$GMD_CACHE_DIR`` or ``~/.cache/gmd``.
+
     Raises
     ------
     MeshRejected
@@ -130,7 +134,7 @@ def prepare_object(
     import trimesh
     from gmd.workers.physics import world_for
 
-    cache_dir = Path(cache_dir) if cache_dir else default_cache_dir()
+    cache_dir = Path(cache_dir) / "prepared" if cache_dir else default_cache_dir()
     entry = cache_dir / _cache_key(loaded, params, gripper)
     record_path = entry / "prepared.json"
     if not record_path.exists():
