@@ -223,7 +223,6 @@ class PhysicsWorld:
             )
 
         def step() -> None:
-            nonlocal table_force
             p.stepSimulation(physicsClientId=c)
 
         # Descend open onto the grasp pose.
