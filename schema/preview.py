@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
 from gmd.schema.conventions import grasp_corners
 from gmd.schema.reader import ImageRecord, open_dataset
 

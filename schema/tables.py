@@ -7,6 +7,7 @@ the schema metadata of every file, so a reader can check what it opens.
 from __future__ import annotations
 
 import pyarrow as pa
+
 from gmd.schema.metrics import METRIC_NAMES
 
 SCHEMA_VERSION = "1.0"

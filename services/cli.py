@@ -99,9 +99,10 @@ def _params_from_args(args):
 
 
 def _cmd_run(args) -> int:
+    from tqdm import tqdm
+
     from gmd.services.coordinator import run_job
     from gmd.workers.corpus import demo_corpus, discover_corpus
-    from tqdm import tqdm
 
     if args.demo == bool(args.corpus):
         raise ValueError("give a CORPUS path or --demo (one of them)")

@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+
 from gmd.workers.contacts import centre_on_contacts, compute_contacts, ray_backend
 from gmd.workers.gripper import GripperSpec
 from gmd.workers.sampling import Candidates

@@ -2,6 +2,7 @@ import json
 from pathlib import Path
 
 import pytest
+
 from gmd.workers.corpus import CorpusError, demo_corpus, discover_corpus
 
 from .conftest import box_on_table

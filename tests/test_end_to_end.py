@@ -4,6 +4,7 @@ import sys
 
 import numpy as np
 import pytest
+
 from gmd.schema import open_dataset
 from gmd.services.cli import main
 

@@ -1,4 +1,5 @@
 import numpy as np
+
 from gmd.evaluator.labelling import balance, provisional_labels
 
 

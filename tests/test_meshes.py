@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 import trimesh
+
 from gmd.workers.meshes import LoadLimits, MeshRejected, load_mesh
 
 from .conftest import box_on_table

@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+
 from gmd.workers.gripper import GripperSpec
 from gmd.workers.meshes import load_mesh
 from gmd.workers.physics import TRIAL_METRICS, world_for

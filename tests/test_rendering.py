@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 import trimesh
+
 from gmd.schema.conventions import project_points
 from gmd.workers.rendering import (
     CameraParams,
@@ -69,3 +70,9 @@ def test_sampled_cameras_stay_within_ten_degrees_of_vertical():
         assert inclination <= 10.0 + 1e-9
         assert np.allclose(E[:3, :3] @ E[:3, :3].T, np.eye(3), atol=1e-12)
         assert np.linalg.det(E[:3, :3]) == pytest.approx(1.0)
+
+
+def test_renderer_restores_the_numpy_alias_pyrender_reads():
+    renderer_for(PARAMS.width, PARAMS.height)
+    # pyrender 0.1.45's Mesh.bounds reads np.infty, which numpy 2 removed.
+    assert np.infty == np.inf  # noqa: NPY201

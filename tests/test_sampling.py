@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+
 from gmd.workers.sampling import (
     SamplingParams,
     angle_set,

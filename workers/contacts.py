@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from gmd.schema.metrics import METRIC_GROUPS
 from gmd.workers.gripper import GripperSpec
 from gmd.workers.sampling import Candidates
@@ -134,19 +135,18 @@ def centre_on_contacts(
     contacts : ContactResult of ``grasps``
     source : (m,) int64, index into ``candidates`` of each grasp's first sampled candidate
     """
-    found = contacts.metrics["contact_found"] == 1
-    centers = candidates.centers.copy()
-    midpoints = contacts.points[found].mean(axis=1)
-    centers[found, :2] = midpoints[:, :2]
-    moved = Candidates(centers=centers[found], phis=candidates.phis[found])
-    recomputed = compute_contacts(mesh, moved, gripper)
+    found = np.flatnonzero(contacts.metrics["contact_found"] == 1)
+    moved_centers = candidates.centers[found].copy()
+    moved_centers[:, :2] = contacts.points[found].mean(axis=1)[:, :2]
+    recomputed = compute_contacts(
+        mesh, Candidates(centers=moved_centers, phis=candidates.phis[found]), gripper
+    )
     with np.errstate(invalid="ignore"):
         same = (recomputed.metrics["contact_found"] == 1) & np.all(
             np.abs(recomputed.points - contacts.points[found]) < 1e-6, axis=(1, 2)
         )
-    keep_moved = np.flatnonzero(found)[same]
     centers = candidates.centers.copy()
-    centers[keep_moved] = moved.centers[same]
+    centers[found[same]] = moved_centers[same]
     # Merge grasps that are now identical: same centre (to 0.1 mm) and same angle.
     key = np.column_stack(
         [np.round(centers[:, :2] / 1e-4), np.round(candidates.phis / 1e-9)]

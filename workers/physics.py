@@ -11,6 +11,7 @@ import tempfile
 from dataclasses import dataclass
 
 import numpy as np
+
 from gmd.schema.metrics import METRIC_GROUPS
 from gmd.workers.gripper import GripperSpec, gripper_urdf
 

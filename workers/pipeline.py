@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+
 from gmd.evaluator.labelling import balance, provisional_labels
 from gmd.schema.conventions import project_grasps, wrap_angle
 from gmd.schema.metrics import METRIC_NAMES

@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+
 from gmd.workers.gripper import GripperSpec
 from gmd.workers.meshes import LoadedMesh, MeshRejected
 
@@ -132,6 +133,7 @@ def prepare_object(
         when the object cannot be made to rest on the table.
     """
     import trimesh
+
     from gmd.workers.physics import world_for
 
     cache_dir = Path(cache_dir) / "prepared" if cache_dir else default_cache_dir()

@@ -96,7 +96,7 @@ class DepthRenderer:
     def __init__(self, width: int, height: int):
         if not hasattr(np, "infty"):
             # pyrender 0.1.45 still reads the alias numpy 2 removed (Mesh.bounds).
-            np.inf = np.inf
+            setattr(np, "infty", np.inf)  # noqa: B010 - a plain assignment trips NPY201
         try:
             import pyrender
         except ImportError as error:
