@@ -17,7 +17,9 @@ def provisional_labels(metrics: dict[str, np.ndarray]) -> tuple[np.ndarray, np.n
 
     Parameters
     ----------
-    metrics : dict of (n,) float64, needs ``force_closure`` and ``sim_success`` (NaN = not run)
+    metrics : dict of (n,) float64, needs ``force_closure`` and ``sim_success``; a NaN
+        ``sim_success`` (no trial was run) does not veto, so a run without trials labels by
+        force closure alone
 
     Returns
     -------
@@ -26,7 +28,8 @@ def provisional_labels(metrics: dict[str, np.ndarray]) -> tuple[np.ndarray, np.n
         trial) or "fine" (in force closure, failed the trial); "" for positives
     """
     closure = metrics["force_closure"] == 1
-    success = np.nan_to_num(metrics["sim_success"], nan=0.0) == 1
+    trial = metrics["sim_success"]
+    success = (trial == 1) | np.isnan(trial)
     labels = (closure & success).astype(np.int8)
     rejected_by = np.where(labels == 1, "", np.where(closure, FINE, COARSE)).astype(object)
     return labels, rejected_by

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import pyarrow as pa
 
-from gmd.schema.metrics import METRIC_NAMES
+from gmd.schema.metrics import METRIC_SPECS
 
 SCHEMA_VERSION = "1.0"
 
@@ -46,9 +46,14 @@ GRASPS_SCHEMA = pa.schema(
     _GRASP_FIELDS
     + [
         _field(
-            name, pa.float64(), "see docs/metrics.md", f"metric {name}; null = not computed", True
+            spec.name,
+            pa.float64(),
+            spec.unit,
+            f"{spec.group} metric, {spec.better} is better: {spec.definition}; null = not "
+            "computed (docs/metrics.md)",
+            True,
         )
-        for name in METRIC_NAMES
+        for spec in METRIC_SPECS.values()
     ],
     metadata={"schema_version": SCHEMA_VERSION, "table": "grasps"},
 )

@@ -8,6 +8,13 @@ from typing import Any
 
 import numpy as np
 
+from gmd.workers.physics import TrialParams
+
+RAW_STEPS = 2000
+STEPS_PER_TRIAL = sum(
+    getattr(TrialParams(), f"{phase}_steps") for phase in ("descend", "close", "lift", "hold")
+)
+
 
 def bench_trials(n_objects: int = 3, max_trials: int = 200, seed: int = 0) -> dict[str, Any]:
     """Per-core speed of the contacts group and the nominal PyBullet trial on demo objects.
@@ -20,7 +27,7 @@ def bench_trials(n_objects: int = 3, max_trials: int = 200, seed: int = 0) -> di
     from gmd.workers.corpus import demo_corpus
     from gmd.workers.gripper import GripperSpec
     from gmd.workers.meshes import load_mesh
-    from gmd.workers.physics import world_for
+    from gmd.workers.physics import PhysicsWorld, world_for
     from gmd.workers.preparation import prepare_object
     from gmd.workers.sampling import sample_candidates
 
@@ -43,6 +50,27 @@ def bench_trials(n_objects: int = 3, max_trials: int = 200, seed: int = 0) -> di
         started = time.perf_counter()
         world.run_trials(grasps.centers[chosen], grasps.phis[chosen])
         trial_seconds = time.perf_counter() - started
+        # The naive way: build the bodies again for every trial instead of restoring state.
+        reloaded = chosen[: max(1, len(chosen) // 4)]
+        started = time.perf_counter()
+        for i in reloaded:
+            world.load_object(prepared.collision_path, prepared.mass, prepared.body_pose)
+            world.run_trials(grasps.centers[i : i + 1], grasps.phis[i : i + 1])
+        reload_seconds = time.perf_counter() - started
+        # Naiver still: a fresh world (table, gripper, object) for every trial.
+        started = time.perf_counter()
+        for i in reloaded:
+            fresh = PhysicsWorld(gripper)
+            fresh.load_object(prepared.collision_path, prepared.mass, prepared.body_pose)
+            fresh.run_trials(grasps.centers[i : i + 1], grasps.phis[i : i + 1])
+            fresh.close()
+        rebuild_seconds = time.perf_counter() - started
+        # PyBullet's raw stepping rate with the same bodies, hand resting beside the object.
+        world.load_object(prepared.collision_path, prepared.mass, prepared.body_pose)
+        started = time.perf_counter()
+        for _ in range(RAW_STEPS):
+            world.p.stepSimulation(physicsClientId=world.client)
+        raw_steps_per_s = RAW_STEPS / (time.perf_counter() - started)
         rows.append(
             {
                 "object": entry.object_id,
@@ -53,9 +81,16 @@ def bench_trials(n_objects: int = 3, max_trials: int = 200, seed: int = 0) -> di
                 "contacts_candidates_per_s": len(sampled) / contact_seconds,
                 "trials_timed": len(chosen),
                 "trials_per_s": len(chosen) / trial_seconds if len(chosen) else None,
+                "trials_per_s_reloading_object": len(reloaded) / reload_seconds,
+                "trials_per_s_rebuilding_world": len(reloaded) / rebuild_seconds,
+                "raw_steps_per_s": raw_steps_per_s,
+                "steps_per_trial": STEPS_PER_TRIAL,
             }
         )
     trial_rates = [r["trials_per_s"] for r in rows if r["trials_per_s"]]
+    reload_ratio = [r["trials_per_s"] / r["trials_per_s_reloading_object"] for r in rows]
+    rebuild_ratio = [r["trials_per_s"] / r["trials_per_s_rebuilding_world"] for r in rows]
+    raw_share = [r["trials_per_s"] * STEPS_PER_TRIAL / r["raw_steps_per_s"] for r in rows]
     return {
         "benchmark": "trials",
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
@@ -65,8 +100,120 @@ def bench_trials(n_objects: int = 3, max_trials: int = 200, seed: int = 0) -> di
         "trials_per_s_per_core_range": [min(trial_rates), max(trial_rates)]
         if trial_rates
         else None,
+        "restore_over_reload_object_median": float(np.median(reload_ratio)),
+        "restore_over_rebuild_world_median": float(np.median(rebuild_ratio)),
+        "trial_stepping_over_raw_stepping_median": float(np.median(raw_share)),
         "candidates_per_object_median": float(np.median([r["candidates"] for r in rows])),
         "contacts_candidates_per_s_median": float(
             np.median([r["contacts_candidates_per_s"] for r in rows])
         ),
+    }
+
+
+# Candidates timed per object for each posteriori group (each is a full PyBullet trial or
+# more); the priori groups are timed over every candidate.
+POSTERIORI_SAMPLE = {"trial": 40, "shake": 20, "robust_trials": 8, "contrastive": 8}
+
+
+def bench_metrics(n_objects: int = 3, seed: int = 0) -> dict[str, Any]:
+    """Seconds per candidate of each metric group on demo objects at the paper's density.
+
+    Each group is timed alone: the groups it needs are computed first and not counted. Also
+    times the batched epsilon against one qhull call per grasp on the same candidates.
+    """
+    import datetime
+
+    from gmd.schema.metrics import GROUP_SPECS, POSTERIORI_GROUPS
+    from gmd.workers.contacts import centre_on_contacts, compute_contacts, ray_backend
+    from gmd.workers.corpus import demo_corpus
+    from gmd.workers.gripper import GripperSpec
+    from gmd.workers.meshes import load_mesh
+    from gmd.workers.metrics import MetricStore, ObjectContext
+    from gmd.workers.preparation import prepare_object
+    from gmd.workers.sampling import sample_candidates
+    from gmd.workers.wrench import epsilon_by_hull, primitive_wrenches, wrench_metrics
+
+    gripper = GripperSpec()
+    rng = np.random.default_rng(seed)
+    rows, backend = [], None
+    eps_batched = eps_hull = 0.0
+    eps_grasps = 0
+    for entry in demo_corpus()[:n_objects]:
+        prepared = prepare_object(load_mesh(entry.path), gripper)
+        sampled = sample_candidates(prepared.mesh.bounds, gripper.max_opening)
+        backend = ray_backend(prepared.mesh)
+        contacts = compute_contacts(prepared.mesh, sampled, gripper)
+        grasps, _, _ = centre_on_contacts(prepared.mesh, sampled, contacts, gripper)
+        context = ObjectContext(
+            prepared.mesh,
+            grasps,
+            prepared.com,
+            prepared.mass,
+            prepared.collision_path,
+            prepared.body_pose,
+            gripper,
+            seed=seed,
+            object_id=entry.object_id,
+        )
+        store = MetricStore(context)
+        found = None
+        costs = {}
+        for group in GROUP_SPECS:
+            if group in (*POSTERIORI_GROUPS, "contrastive"):
+                pool = found if found is not None and len(found) else np.arange(len(grasps))
+                size = min(POSTERIORI_SAMPLE[group], len(pool))
+                indices = np.sort(rng.choice(pool, size=size, replace=False))
+            else:
+                indices = np.arange(len(grasps))
+            for required in GROUP_SPECS[group].requires:
+                store.compute(required, indices)
+            before = store.seconds[group]
+            computed = store.compute(group, indices)
+            costs[group] = (store.seconds[group] - before) / max(len(computed), 1)
+            if group == "contacts":
+                # Trials are timed on grasps with contacts, where they do real work.
+                found = np.flatnonzero(store.values["contact_found"] == 1)
+        # Epsilon both ways on the same grasps with contacts (at most 2000 for the loop).
+        sample = found[:2000]
+        closure = store.values["force_closure"][sample] == 1
+        points, normals = store.points[sample], -store.normals[sample]
+        started = time.perf_counter()
+        wrench_metrics(points, normals, closure, prepared.com, context.radius, gripper.friction)
+        eps_batched += time.perf_counter() - started
+        _, wrenches = primitive_wrenches(
+            points, normals, prepared.com, context.radius, gripper.friction
+        )
+        started = time.perf_counter()
+        for w in wrenches:
+            epsilon_by_hull(w)
+        eps_hull += time.perf_counter() - started
+        eps_grasps += len(sample)
+        rows.append(
+            {
+                "object": entry.object_id,
+                "candidates": len(sampled),
+                "grasps": len(grasps),
+                "with_contacts": len(found),
+                "convex_parts": prepared.convex_parts,
+                "seconds_per_candidate": costs,
+            }
+        )
+    groups = {}
+    for group in GROUP_SPECS:
+        values = [row["seconds_per_candidate"][group] for row in rows]
+        groups[group] = {"median": float(np.median(values)), "range": [min(values), max(values)]}
+    return {
+        "benchmark": "metrics",
+        "date": datetime.date.today().isoformat(),
+        "command": f"gmd bench metrics --objects {n_objects} --seed {seed}",
+        "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+        "ray_backend": backend,
+        "objects": rows,
+        "groups": groups,
+        "epsilon": {
+            "grasps": eps_grasps,
+            "batched_s_per_grasp": eps_batched / max(eps_grasps, 1),
+            "hull_s_per_grasp": eps_hull / max(eps_grasps, 1),
+            "speedup": eps_hull / eps_batched if eps_batched else None,
+        },
     }

@@ -36,6 +36,18 @@ def _run_parser(commands) -> None:
     run.add_argument("--seed", type=int, default=0)
     run.add_argument("--cache-dir", default=None, help="preparation cache (~/.cache/gmd)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.add_argument(
+        "--exhaustive",
+        action="store_true",
+        help="compute all 36 metrics for every candidate and keep every candidate",
+    )
+    run.add_argument(
+        "--metrics",
+        default=None,
+        metavar="GROUPS",
+        help="compute only these groups for every candidate and keep every candidate: "
+        "'priori', 'posteriori', 'all' or group names, comma-separated",
+    )
     run.set_defaults(handler=_cmd_run)
 
 
@@ -64,6 +76,43 @@ def _bench_parser(commands) -> None:
     trials.add_argument("--trials", type=int, default=200, help="trials timed per object")
     trials.add_argument("--seed", type=int, default=0)
     trials.set_defaults(handler=_cmd_bench_trials)
+    metrics = kinds.add_parser(
+        "metrics", help="cost per candidate of each metric group on demo objects"
+    )
+    metrics.add_argument("--objects", type=int, default=3, help="demo objects (default 3)")
+    metrics.add_argument("--seed", type=int, default=0)
+    metrics.add_argument(
+        "--out",
+        default=None,
+        help="where to write the group costs (default: the evaluator's group_costs.json)",
+    )
+    metrics.add_argument("--json", action="store_true", help="print the full JSON report")
+    metrics.set_defaults(handler=_cmd_bench_metrics)
+
+
+def _cmd_bench_metrics(args) -> int:
+    from gmd.evaluator.costs import default_costs_path, write_group_costs
+    from gmd.services.bench import bench_metrics
+
+    if args.objects < 1:
+        raise ValueError("--objects must be at least 1")
+    report = bench_metrics(args.objects, args.seed)
+    out = write_group_costs(report, args.out or default_costs_path())
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print(f"ray casting: {report['ray_backend']}; {len(report['objects'])} objects")
+        print(f"{'group':15s} {'s/candidate':>12s} {'spread (min-max)':>24s}")
+        for group, cost in report["groups"].items():
+            low, high = cost["range"]
+            print(f"{group:15s} {cost['median']:12.3g} {low:11.3g} - {high:<11.3g}")
+        eps = report["epsilon"]
+        print(
+            f"epsilon: batched {eps['batched_s_per_grasp']:.3g} s/grasp, qhull loop "
+            f"{eps['hull_s_per_grasp']:.3g} s/grasp, {eps['speedup']:.1f}x"
+        )
+    print(f"group costs written to {out}", file=sys.stderr)
+    return 0
 
 
 def _cmd_bench_trials(args) -> int:
@@ -95,7 +144,23 @@ def _params_from_args(args):
         ),
         seed=args.seed,
         shard_size=args.shard_size,
+        groups=_groups_from_args(args),
     )
+
+
+def _groups_from_args(args) -> tuple[str, ...]:
+    from gmd.schema.metrics import resolve_groups
+
+    if args.exhaustive and args.metrics:
+        raise ValueError("--exhaustive computes every group; --metrics picks some: use one")
+    if args.exhaustive:
+        return resolve_groups("all")
+    if args.metrics is not None:
+        groups = resolve_groups(args.metrics)
+        if not groups:
+            raise ValueError("--metrics names no group")
+        return groups
+    return ()
 
 
 def _cmd_run(args) -> int:

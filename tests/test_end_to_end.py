@@ -6,10 +6,29 @@ import numpy as np
 import pytest
 
 from gmd.schema import open_dataset
+from gmd.schema.metrics import GROUP_SPECS, METRIC_GROUPS, METRIC_NAMES
 from gmd.services.cli import main
 
 from .conftest import box_on_table
 
+# Metrics defined for every candidate, contact or not.
+ALWAYS_DEFINED = {
+    "contact_found",
+    "force_closure",
+    "epsilon_quality",
+    "wrench_volume",
+    "com_offset",
+    "gravity_torque_ratio",
+    "pad_occupancy",
+    "approach_clearance",
+    "axis_alignment",
+    "robust_force_closure",
+    "sim_success",
+    "shake_success",
+    "max_shake_level",
+    "robust_success_rate",
+    "closure_agreement",
+}
 QUICK = ["--grid-step", "0.01", "--angles", "8", "--views", "2", "--image-size", "160"]
 
 
@@ -134,3 +153,39 @@ def test_bench_trials_reports_measured_rates(capsys):
     assert row["trials_timed"] == 5 and row["trials_per_s"] > 0
     assert row["candidates"] > row["in_force_closure"] > 0
     assert report["ray_backend"] == "embree"
+
+
+def test_exhaustive_run_keeps_every_candidate_with_all_36_metrics(ray_session, tmp_path, capsys):
+    out = tmp_path / "exhaustive"
+    coarse = ["--grid-step", "0.03", "--angles", "4", "--views", "1", "--image-size", "96"]
+    code, summary, _ = _run(
+        capsys, "--demo", "--limit", "1", "--exhaustive", "--out", str(out), *coarse
+    )
+    assert code == 0
+    ds = open_dataset(str(out))
+    grasps, objects = ds.grasps(), ds.objects()
+    # Every distinct candidate is kept (no balancing), once per image.
+    assert grasps.num_rows == objects.column("n_unique")[0].as_py()
+    for name in METRIC_NAMES:
+        column = grasps.column(name)
+        if name in ALWAYS_DEFINED:
+            assert column.null_count == 0, name
+    assert ds.manifest["job"]["params"]["groups"] == list(GROUP_SPECS)
+
+
+def test_metrics_option_computes_only_the_groups_asked_for(ray_session, tmp_path, capsys):
+    out = tmp_path / "priori"
+    coarse = ["--grid-step", "0.03", "--angles", "4", "--views", "1", "--image-size", "96"]
+    code, _, _ = _run(
+        capsys, "--demo", "--limit", "1", "--metrics", "shape,wrench", "--out", str(out), *coarse
+    )
+    assert code == 0
+    grasps = open_dataset(str(out)).grasps()
+    computed = {name for name in METRIC_NAMES if grasps.column(name).null_count < grasps.num_rows}
+    assert computed <= set(
+        METRIC_GROUPS["contacts"] + METRIC_GROUPS["wrench"] + METRIC_GROUPS["shape"]
+    )
+    assert grasps.column("axis_alignment").null_count == 0
+    assert grasps.column("sim_success").null_count == grasps.num_rows
+    code, _, err = _run(capsys, "--demo", "--metrics", "friction", "--out", str(tmp_path / "x"))
+    assert code == 2 and "unknown metric group 'friction'" in err

@@ -28,9 +28,26 @@ class TrialParams:
     lift_steps: int = 96
     hold_steps: int = 48
     success_lift_fraction: float = 0.7  # the object must rise this share of the lift
+    shake_amplitudes: tuple[float, ...] = (0.01, 0.02, 0.03, 0.04)  # m, one level each
+    shake_frequency: float = 5.0  # Hz; 1 cm at 5 Hz peaks at 1 g, 4 cm at 4 g
+    twist_angle: float = 0.5236  # rad (30 degrees)
+    twist_steps: int = 24  # each way
+    held_slip: float = 0.01  # m the object may move in the hand and still count as held
+
+
+@dataclass(frozen=True)
+class TrialNoise:
+    """One noisy trial's perturbation, applied to every grasp of a robust batch."""
+
+    dx: float = 0.0  # m
+    dy: float = 0.0  # m
+    dphi: float = 0.0  # rad
+    friction_factor: float = 1.0
+    mass_factor: float = 1.0
 
 
 TRIAL_METRICS = METRIC_GROUPS["trial"]
+SHAKE_METRICS = METRIC_GROUPS["shake"]
 
 
 def _import_pybullet():
@@ -92,6 +109,22 @@ class PhysicsWorld:
             [0, 0, 0],
             [0, 0, 2],
             physicsClientId=self.client,
+        )
+        # Parallel-jaw fingers move together (a rack or a linkage): without this gear two
+        # saturated motors leave the object free to slide along the closing axis.
+        self.gear = p.createConstraint(
+            self.hand,
+            self.fingers[0],
+            self.hand,
+            self.fingers[1],
+            p.JOINT_GEAR,
+            [1, 0, 0],
+            [0, 0, 0],
+            [0, 0, 0],
+            physicsClientId=self.client,
+        )
+        p.changeConstraint(
+            self.gear, gearRatio=-1, maxForce=1e4, erp=0.8, physicsClientId=self.client
         )
         self.object: int | None = None
         self.state: int | None = None
@@ -159,6 +192,7 @@ class PhysicsWorld:
         self.remove_object()
         self._park_hand()
         self.object = self._create_body(collision_path, mass, pose)
+        self.object_mass = mass
         self.state = self.p.saveState(physicsClientId=self.client)
 
     def _park_hand(self) -> None:
@@ -173,28 +207,61 @@ class PhysicsWorld:
     # -- trials ----------------------------------------------------------------------------
 
     def run_trials(
-        self, centers: np.ndarray, phis: np.ndarray, params: TrialParams = TrialParams()
+        self,
+        centers: np.ndarray,
+        phis: np.ndarray,
+        params: TrialParams = TrialParams(),
+        shake: bool = False,
+        noise: TrialNoise | None = None,
     ) -> dict[str, np.ndarray]:
-        """The nominal trial for each grasp: descend open, close, lift, hold.
+        """The nominal trial for each grasp: descend open, close, lift, hold (then shake).
 
         Parameters
         ----------
         centers : (n, 3) float64, metres, grasp centres in the world frame
         phis : (n,) float64, radians, grasp axis angle from world +x
+        shake : bool, continue each held grasp with the shake and twist sequence
+        noise : TrialNoise, perturb pose, pad friction and object mass for this batch
 
         Returns
         -------
-        metrics : dict of (n,) float64 arrays, one per name in TRIAL_METRICS
+        metrics : dict of (n,) float64, the TRIAL_METRICS (and SHAKE_METRICS with
+            ``shake``), plus ``center_shift_aux``: the object-frame distance between the
+            grasp centre before closing and the hand after closing
         """
         if self.object is None:
             raise RuntimeError("load_object must be called before run_trials")
-        results = {name: np.full(len(centers), np.nan) for name in TRIAL_METRICS}
-        for i, (center, phi) in enumerate(zip(np.asarray(centers), np.asarray(phis), strict=True)):
-            for name, value in self._trial(center, float(phi), params).items():
-                results[name][i] = value
+        names = (*TRIAL_METRICS, *(SHAKE_METRICS if shake else ()), "center_shift_aux")
+        results = {name: np.full(len(centers), np.nan) for name in names}
+        noise = noise or TrialNoise()
+        centers = np.asarray(centers, dtype=np.float64) + [noise.dx, noise.dy, 0.0]
+        phis = np.asarray(phis, dtype=np.float64) + noise.dphi
+        self._apply_noise(noise)
+        try:
+            for i, (center, phi) in enumerate(zip(centers, phis, strict=True)):
+                for name, value in self._trial(center, float(phi), params, shake).items():
+                    results[name][i] = value
+        finally:
+            self._apply_noise(TrialNoise())
         return results
 
-    def _trial(self, center: np.ndarray, phi: float, params: TrialParams) -> dict[str, float]:
+    def _apply_noise(self, noise: TrialNoise) -> None:
+        # restoreState restores poses and velocities, not dynamics, so these stay until reset.
+        p, c = self.p, self.client
+        for link in (-1, *self.fingers):
+            p.changeDynamics(
+                self.hand,
+                link,
+                lateralFriction=self.gripper.friction * noise.friction_factor,
+                physicsClientId=c,
+            )
+        p.changeDynamics(
+            self.object, -1, mass=self.object_mass * noise.mass_factor, physicsClientId=c
+        )
+
+    def _trial(
+        self, center: np.ndarray, phi: float, params: TrialParams, shake: bool
+    ) -> dict[str, float]:
         p, c, hand, obj = self.p, self.client, self.hand, self.object
         spec = self.gripper
         p.restoreState(self.state, physicsClientId=c)
@@ -275,7 +342,7 @@ class PhysicsWorld:
             and len(right) > 0
             and not touching_table
         )
-        return {
+        metrics = {
             "sim_success": float(success),
             "lift_ratio": float(rise / hand_rise) if hand_rise > 1e-6 else np.nan,
             "final_width": float(final_width),
@@ -293,6 +360,79 @@ class PhysicsWorld:
                 tangential / (spec.friction * normal_total) if normal_total > 0 else np.nan
             ),
             "table_contact_force": float(table_force),
+        }
+        # Where the grasp centre sat on the object before closing, against where the hand
+        # sits on it after closing: the contrastive group's center_shift.
+        planned = p.multiplyTransforms(*p.invertTransform(*object_start), center, [0, 0, 0, 1])
+        reached = p.multiplyTransforms(*p.invertTransform(*object_closed), *hand_closed)
+        metrics["center_shift_aux"] = float(np.linalg.norm(np.subtract(planned[0], reached[0])))
+        if shake:
+            top = [center[0], center[1], center[2] + params.lift_height]
+            metrics.update(self._shake(top, phi, params, held=success))
+        return metrics
+
+    def _held(self, reference, params: TrialParams) -> tuple[bool, float]:
+        """Whether both fingers still hold the object, and its slip in the hand since
+        ``reference`` (the object's pose in the hand frame)."""
+        p, c, hand, obj = self.p, self.client, self.hand, self.object
+        relative = p.multiplyTransforms(
+            *p.invertTransform(*p.getBasePositionAndOrientation(hand, physicsClientId=c)),
+            *p.getBasePositionAndOrientation(obj, physicsClientId=c),
+        )
+        slip = float(np.linalg.norm(np.subtract(relative[0], reference[0])))
+        touching = all(
+            p.getContactPoints(hand, obj, finger, -1, physicsClientId=c) for finger in self.fingers
+        )
+        return bool(touching and slip < params.held_slip), slip
+
+    def _shake(self, top, phi: float, params: TrialParams, held: bool) -> dict[str, float]:
+        """Translational shake of rising amplitude, then twists, from the hold pose."""
+        if not held:
+            return {
+                "shake_success": 0.0,
+                "shake_slip": np.nan,
+                "twist_success": 0.0,
+                "max_shake_level": 0.0,
+            }
+        p, c = self.p, self.client
+        base = p.getQuaternionFromEuler([0, 0, phi])
+        reference = p.multiplyTransforms(
+            *p.invertTransform(*p.getBasePositionAndOrientation(self.hand, physicsClientId=c)),
+            *p.getBasePositionAndOrientation(self.object, physicsClientId=c),
+        )
+
+        def pose(offset, orientation=base) -> None:
+            position = np.add(top, offset).tolist()
+            p.changeConstraint(
+                self.constraint, position, orientation, maxForce=1e4, physicsClientId=c
+            )
+            p.stepSimulation(physicsClientId=c)
+
+        period = max(2, round(1.0 / (params.shake_frequency * TIME_STEP)))
+        levels, slip = 0, 0.0
+        for amplitude in params.shake_amplitudes:
+            for axis in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)):
+                for k in range(1, period + 1):
+                    pose(np.multiply(axis, amplitude * np.sin(2 * np.pi * k / period)))
+            held, slip = self._held(reference, params)
+            if not held:
+                break
+            levels += 1
+        shaken = levels == len(params.shake_amplitudes)
+        twisted = False
+        if shaken:
+            axis_world = (np.cos(phi), np.sin(phi), 0.0)
+            for twist_axis in ((0.0, 0.0, 1.0), axis_world):
+                for k in [*range(1, params.twist_steps + 1), *range(params.twist_steps, -1, -1)]:
+                    angle = params.twist_angle * k / params.twist_steps
+                    turn = p.getQuaternionFromAxisAngle(twist_axis, angle)
+                    pose((0.0, 0.0, 0.0), p.multiplyTransforms([0, 0, 0], turn, [0, 0, 0], base)[1])
+            twisted = self._held(reference, params)[0]
+        return {
+            "shake_success": float(shaken),
+            "shake_slip": slip,
+            "twist_success": float(twisted),
+            "max_shake_level": float(levels),
         }
 
     def _contact_force(self, body_a: int, body_b: int) -> float:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -27,7 +28,8 @@ from gmd.workers.contacts import centre_on_contacts, compute_contacts
 from gmd.workers.corpus import CorpusEntry
 from gmd.workers.gripper import GripperSpec
 from gmd.workers.meshes import LoadLimits, MeshRejected, load_mesh
-from gmd.workers.physics import TrialParams, world_for
+from gmd.workers.metrics import MetricParams, MetricStore, ObjectContext
+from gmd.workers.physics import TrialParams
 from gmd.workers.preparation import PrepareParams, prepare_object
 from gmd.workers.rendering import CameraParams, renderer_for, sample_cameras
 from gmd.workers.sampling import SamplingParams, sample_candidates
@@ -43,13 +45,20 @@ class JobParams:
     trial: TrialParams = field(default_factory=TrialParams)
     camera: CameraParams = field(default_factory=CameraParams)
     limits: LoadLimits = field(default_factory=LoadLimits)
+    metrics: MetricParams = field(default_factory=MetricParams)
     seed: int = 0
     shard_size: int = 4
+    # Groups computed for every candidate, every candidate kept (exhaustive / analysis
+    # runs); empty means the labelling pipeline computes only what its labels need.
+    groups: tuple[str, ...] = ()
+
+    @property
+    def exhaustive(self) -> bool:
+        return bool(self.groups)
 
     def to_dict(self) -> dict[str, Any]:
-        values = dataclasses.asdict(self)
-        values["camera"]["distance"] = list(values["camera"]["distance"])
-        return values
+        # JSON has no tuples: every tuple becomes a list, and from_dict turns them back.
+        return json.loads(json.dumps(dataclasses.asdict(self)))
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> JobParams:
@@ -60,14 +69,16 @@ class JobParams:
             "trial": TrialParams,
             "camera": CameraParams,
             "limits": LoadLimits,
+            "metrics": MetricParams,
         }
-        kwargs = {k: v for k, v in values.items() if k not in parts}
+
+        def tuples(mapping: dict[str, Any]) -> dict[str, Any]:
+            return {k: tuple(v) if isinstance(v, list) else v for k, v in mapping.items()}
+
+        kwargs = tuples({k: v for k, v in values.items() if k not in parts})
         for name, kind in parts.items():
             if name in values:
-                sub = dict(values[name])
-                if name == "camera" and "distance" in sub:
-                    sub["distance"] = tuple(sub["distance"])
-                kwargs[name] = kind(**sub)
+                kwargs[name] = kind(**tuples(dict(values[name])))
         return cls(**kwargs)
 
 
@@ -121,26 +132,38 @@ def _annotate(
     sampled = sample_candidates(prepared.mesh.bounds, gripper.max_opening, params.sampling)
     contacts = compute_contacts(prepared.mesh, sampled, gripper)
     candidates, contacts, sampled_id = centre_on_contacts(prepared.mesh, sampled, contacts, gripper)
-    metrics = {name: np.full(len(candidates), np.nan) for name in METRIC_NAMES}
-    metrics.update(contacts.metrics)
-    # Trials are costly: only candidates in force closure can pass the provisional rule.
-    in_closure = np.flatnonzero(metrics["force_closure"] == 1)
-    world = world_for(gripper)
-    world.load_object(prepared.collision_path, prepared.mass, prepared.body_pose)
-    trials = world.run_trials(
-        candidates.centers[in_closure], candidates.phis[in_closure], params.trial
+    context = ObjectContext(
+        mesh=prepared.mesh,
+        candidates=candidates,
+        center_of_mass=prepared.com,
+        mass=prepared.mass,
+        collision_path=prepared.collision_path,
+        body_pose=prepared.body_pose,
+        gripper=gripper,
+        metric_params=params.metrics,
+        trial_params=params.trial,
+        seed=params.seed,
+        object_id=entry.object_id,
     )
-    for name, values in trials.items():
-        metrics[name][in_closure] = values
-
+    store = MetricStore(context, contacts)
+    if params.exhaustive:
+        store.compute_all(params.groups)
+        keep = np.arange(len(candidates))
+    else:
+        # Trials are costly: only candidates in force closure can pass the provisional rule.
+        store.compute("trial", np.flatnonzero(store.values["force_closure"] == 1))
+    metrics = store.values
     labels, rejected_by = provisional_labels(metrics)
-    keep = balance(labels, rejected_by, rng)
+    if not params.exhaustive:
+        keep = balance(labels, rejected_by, rng)
     row.update(
         n_candidates=len(sampled),
         n_unique=len(candidates),
         n_positive=int(labels[keep].sum()),
         n_negative=int(len(keep) - labels[keep].sum()),
-        n_trials=len(in_closure),
+        n_trials=store.computed["trial"]
+        + store.computed["shake"]
+        + params.metrics.robust_trials * store.computed["robust_trials"],
     )
 
     intrinsics, extrinsics = sample_cameras(prepared.mesh.bounds.mean(axis=0), rng, params.camera)

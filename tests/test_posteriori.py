@@ -1,0 +1,132 @@
+"""The posteriori groups in PyBullet: nominal trial, shake, robust trials, and concavity."""
+
+import numpy as np
+import pytest
+import trimesh
+
+from gmd.schema.metrics import GROUP_SPECS, METRIC_NAMES, POSTERIORI_GROUPS
+from gmd.workers.gripper import GripperSpec
+from gmd.workers.meshes import load_mesh
+from gmd.workers.metrics import MetricStore, ObjectContext
+from gmd.workers.physics import world_for
+from gmd.workers.preparation import PrepareParams, prepare_object
+from gmd.workers.sampling import Candidates
+
+GRIPPER = GripperSpec()
+
+
+def _prepare(tmp_path, cache, mesh, name, **params):
+    path = tmp_path / f"{name}.stl"
+    mesh.export(path)
+    return prepare_object(load_mesh(path), GRIPPER, PrepareParams(**params), cache)
+
+
+def _store(prepared, offsets, phis, z, object_id="object"):
+    center = prepared.mesh.bounds.mean(axis=0)
+    centers = np.array([[center[0] + dx, center[1] + dy, z] for dx, dy in offsets])
+    context = ObjectContext(
+        prepared.mesh,
+        Candidates(centers, np.asarray(phis, float)),
+        prepared.com,
+        prepared.mass,
+        prepared.collision_path,
+        prepared.body_pose,
+        GRIPPER,
+        seed=3,
+        object_id=object_id,
+    )
+    return MetricStore(context)
+
+
+def _short_axis(prepared):
+    return 0.0 if prepared.mesh.extents[0] < prepared.mesh.extents[1] else np.pi / 2
+
+
+@pytest.fixture
+def box(tmp_path, private_cache):
+    return _prepare(
+        tmp_path, private_cache, trimesh.creation.box((0.04, 0.06, 0.05)), "box", target_size=0.06
+    )
+
+
+def test_a_centred_grasp_on_a_box_succeeds_survives_the_shake_and_barely_slips(box):
+    store = _store(box, [(0.0, 0.0)], [_short_axis(box)], z=0.02)
+    store.compute("shake")
+    store.compute("robust_trials")
+    v = store.values
+    assert v["sim_success"][0] == 1.0
+    assert v["shake_success"][0] == 1.0 and v["twist_success"][0] == 1.0
+    assert v["max_shake_level"][0] == 4.0
+    assert v["lift_slip"][0] < 0.005 and v["shake_slip"][0] < 0.01
+    assert v["robust_success_rate"][0] == 1.0
+    # Shake ran the nominal trial on the way; the trial group is done without running again.
+    assert store.done["trial"][0] and store.computed["trial"] == 0
+
+
+def test_an_off_centre_grasp_on_a_long_heavy_bar_turns_or_drops_it(tmp_path, private_cache):
+    bar = _prepare(
+        tmp_path,
+        private_cache,
+        trimesh.creation.box((0.16, 0.03, 0.03)),
+        "bar",
+        target_size=0.16,
+        density=8000.0,
+    )
+    across = _short_axis(bar)
+    along = np.array([np.cos(across + np.pi / 2), np.sin(across + np.pi / 2)])
+    store = _store(bar, [(0.0, 0.0), tuple(0.06 * along)], [across, across], z=0.015)
+    store.compute("trial")
+    v = store.values
+    assert v["sim_success"][0] == 1.0 and v["lift_rotation"][0] < 0.05
+    assert v["sim_success"][1] == 0.0 or v["lift_rotation"][1] > 0.2
+
+
+def test_a_ring_is_grasped_through_its_hole_not_as_its_convex_hull(tmp_path, private_cache):
+    ring = trimesh.creation.annulus(r_min=0.03, r_max=0.04, height=0.03)
+    prepared = _prepare(tmp_path, private_cache, ring, "ring", target_size=0.08)
+    assert prepared.convex_parts > 1
+    # Pinch the wall at +x: the left jaw opens inside the hole, the right one outside.
+    store = _store(prepared, [(0.035, 0.0)], [0.0], z=0.02)
+    store.compute("trial")
+    assert store.values["sim_success"][0] == 1.0
+    # A 1 cm wall; the decomposition's parts are a few millimetres fuller than the mesh.
+    assert store.values["final_width"][0] < 0.02
+    # The same grasp on the ring's convex hull (what PyBullet would collide without the
+    # decomposition) cannot close on a 1 cm wall.
+    hull_path = tmp_path / "hull.obj"
+    hull = ring.convex_hull
+    hull.apply_translation(-hull.center_mass)
+    hull.export(hull_path)
+    world = world_for(GRIPPER)
+    world.load_object(str(hull_path), prepared.mass, prepared.body_pose)
+    centre = prepared.mesh.bounds.mean(axis=0)
+    hulled = world.run_trials(np.array([[centre[0] + 0.035, centre[1], 0.02]]), np.zeros(1))
+    assert hulled["final_width"][0] > 0.03
+
+
+def test_the_same_seed_gives_the_same_posteriori_metrics(box):
+    offsets = [(0.0, 0.0), (0.0, 0.012), (0.01, -0.01)]
+    phis = [_short_axis(box), 0.3, -0.5]
+    first = _store(box, offsets, phis, z=0.02)
+    second = _store(box, offsets[::-1], phis[::-1], z=0.02)
+    for store in (first, second):
+        store.compute_all(POSTERIORI_GROUPS)
+    for group in POSTERIORI_GROUPS:
+        for name in GROUP_SPECS[group].names:
+            np.testing.assert_array_equal(
+                first.values[name], second.values[name][::-1], err_msg=name
+            )
+
+
+def test_every_metric_is_finite_or_null(box):
+    store = _store(
+        box, [(0.0, 0.0), (0.15, 0.0), (0.0, 0.02), (0.03, 0.035)], [0.0, 0.0, 0.7, -1.2], z=0.02
+    )
+    store.compute_all(GROUP_SPECS)
+    for name in METRIC_NAMES:
+        values = store.values[name]
+        assert not np.any(np.isinf(values)), name
+    # The grasp 15 cm away touches nothing: width and contact-based metrics are null.
+    assert np.isnan(store.values["grasp_width"][1])
+    assert store.values["sim_success"][1] == 0.0
+    assert np.isnan(store.values["shake_slip"][1])

@@ -1,0 +1,296 @@
+"""The lazy metric store: computes any metric group for any candidates of one object, once.
+
+Each group of the registry (``gmd.schema.metrics``) has one function here. ``MetricStore``
+runs a group only for the candidates that do not have it yet, after the groups it needs,
+and counts what it computed and how long it took; the evaluator's lazy engine drives it
+through ``MetricStore.compute``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gmd.schema.metrics import GROUP_SPECS, METRIC_GROUPS, METRIC_NAMES
+from gmd.workers.contacts import ContactResult, compute_contacts
+from gmd.workers.gripper import GripperSpec
+from gmd.workers.physics import TrialNoise, TrialParams, world_for
+from gmd.workers.priori import (
+    collision_metrics,
+    footprint_minor_angle,
+    mass_metrics,
+    object_radius,
+    pad_metrics,
+    robust_offsets,
+    robust_priori_metrics,
+    shape_metrics,
+)
+from gmd.workers.sampling import Candidates
+from gmd.workers.wrench import WrenchParams, wrench_metrics
+
+
+@dataclass(frozen=True)
+class MetricParams:
+    cone_edges: int = 8  # sides of each contact's friction pyramid
+    torsion_radius: float = 0.005  # m, soft-finger torsional friction = mu * radius * f_n
+    robust_samples: int = 10  # K perturbations for robust_force_closure
+    robust_trials: int = 5  # N noisy trials for robust_success_rate
+    position_sigma: float = 0.0025  # m
+    angle_sigma: float = 0.0873  # rad (5 degrees)
+    friction_range: tuple[float, float] = (0.7, 1.1)  # factor on the pads' friction
+    mass_range: tuple[float, float] = (0.8, 1.25)  # factor on the object's mass
+
+    @property
+    def wrench(self) -> WrenchParams:
+        return WrenchParams(self.cone_edges, self.torsion_radius)
+
+
+@dataclass
+class ObjectContext:
+    """What the group functions need to know about one prepared object.
+
+    Attributes
+    ----------
+    mesh : trimesh.Trimesh, world frame, on the table
+    candidates : Candidates, the object's (centred, merged) grasps
+    center_of_mass : (3,) float64, metres; mass : float, kg
+    collision_path, body_pose : the physics body (see ``PreparedObject``)
+    """
+
+    mesh: object
+    candidates: Candidates
+    center_of_mass: np.ndarray
+    mass: float
+    collision_path: str
+    body_pose: np.ndarray
+    gripper: GripperSpec
+    metric_params: MetricParams = field(default_factory=MetricParams)
+    trial_params: TrialParams = field(default_factory=TrialParams)
+    seed: int = 0
+    object_id: str = ""
+
+    def __post_init__(self) -> None:
+        self.radius = object_radius(self.mesh, self.center_of_mass)
+        self._world_ready = False
+
+    def rng(self, purpose: str) -> np.random.Generator:
+        """A generator fixed by the job seed, the object and the purpose, so a group's
+        random draws do not depend on which groups ran before it."""
+        digest = hashlib.sha256(f"{self.object_id}\0{purpose}".encode()).digest()
+        return np.random.default_rng([self.seed, int.from_bytes(digest[:8], "little")])
+
+    def world(self):
+        """This process's physics world with the object loaded (once per object)."""
+        world = world_for(self.gripper)
+        if not self._world_ready or world.object is None:
+            world.load_object(self.collision_path, self.mass, self.body_pose)
+            self._world_ready = True
+        return world
+
+    def subset(self, indices: np.ndarray) -> Candidates:
+        return Candidates(self.candidates.centers[indices], self.candidates.phis[indices])
+
+
+GroupFunction = Callable[[ObjectContext, "MetricStore", np.ndarray], dict[str, np.ndarray]]
+
+
+class MetricStore:
+    """Metric values of one object's candidates, filled group by group on demand.
+
+    Parameters
+    ----------
+    context : ObjectContext
+    contacts : ContactResult, optional, contacts already computed for all candidates
+    """
+
+    def __init__(self, context: ObjectContext, contacts: ContactResult | None = None):
+        n = len(context.candidates)
+        self.context = context
+        self.values = {name: np.full(n, np.nan) for name in METRIC_NAMES}
+        self.done = {group: np.zeros(n, dtype=bool) for group in GROUP_SPECS}
+        self.points = np.full((n, 2, 3), np.nan)
+        self.normals = np.full((n, 2, 3), np.nan)
+        self.aux: dict[str, np.ndarray] = {}
+        self.computed: Counter[str] = Counter()  # candidates per group
+        self.seconds: Counter[str] = Counter()
+        if contacts is not None:
+            self._store(np.arange(n), contacts.metrics)
+            self.points[:], self.normals[:] = contacts.points, contacts.normals
+            self.done["contacts"][:] = True
+
+    def __len__(self) -> int:
+        return len(self.context.candidates)
+
+    def compute(self, group: str, indices: Iterable[int] | np.ndarray | None = None) -> np.ndarray:
+        """Compute ``group`` for the candidates among ``indices`` (default all) lacking it.
+
+        Returns
+        -------
+        computed : (k,) int64, the candidates it was computed for now
+        """
+        if group not in GROUP_SPECS:
+            raise KeyError(f"unknown metric group {group!r}")
+        wanted = np.arange(len(self)) if indices is None else np.asarray(indices, np.int64)
+        todo = np.unique(wanted[~self.done[group][wanted]])
+        if len(todo) == 0:
+            return todo
+        for required in GROUP_SPECS[group].requires:
+            self.compute(required, todo)
+        started = time.perf_counter()
+        results = GROUP_FUNCTIONS[group](self.context, self, todo)
+        self.seconds[group] += time.perf_counter() - started
+        self.computed[group] += len(todo)
+        self._store(todo, results)
+        self.done[group][todo] = True
+        # A group may yield another's metrics on the way (shake runs the nominal trial):
+        # keep them where that group had not run yet.
+        for other, names in METRIC_GROUPS.items():
+            if other != group and names[0] in results:
+                fresh = todo[~self.done[other][todo]]
+                mask = np.isin(todo, fresh)
+                self._store(fresh, {k: results[k][mask] for k in names})
+                self.done[other][fresh] = True
+        return todo
+
+    def metric(self, name: str, indices: np.ndarray | None = None) -> np.ndarray:
+        """Values of one metric, computing its group first where needed."""
+        from gmd.schema.metrics import METRIC_TO_GROUP
+
+        self.compute(METRIC_TO_GROUP[name], indices)
+        values = self.values[name]
+        return values if indices is None else values[np.asarray(indices, np.int64)]
+
+    def compute_all(self, groups: Iterable[str]) -> None:
+        """Every candidate gets ``groups`` (exhaustive mode); shake first, as it yields the
+        nominal trial too."""
+        ordered = sorted(groups, key=lambda g: (g != "shake", list(GROUP_SPECS).index(g)))
+        for group in ordered:
+            self.compute(group)
+
+    def _store(self, indices: np.ndarray, results: dict[str, np.ndarray]) -> None:
+        for name, values in results.items():
+            target = self.values if name in self.values else self.aux
+            if name not in target:
+                target[name] = np.full(len(self), np.nan)
+            target[name][indices] = values
+
+
+# -- the group functions ----------------------------------------------------------------------
+
+
+def _contacts(ctx: ObjectContext, store: MetricStore, idx: np.ndarray) -> dict[str, np.ndarray]:
+    result = compute_contacts(ctx.mesh, ctx.subset(idx), ctx.gripper)
+    store.points[idx], store.normals[idx] = result.points, result.normals
+    return result.metrics
+
+
+def _wrench(ctx: ObjectContext, store: MetricStore, idx: np.ndarray) -> dict[str, np.ndarray]:
+    closure = store.values["force_closure"][idx] == 1
+    # The jaws push along the inward normals, the opposite of the surface normals.
+    return wrench_metrics(
+        store.points[idx],
+        -store.normals[idx],
+        closure,
+        ctx.center_of_mass,
+        ctx.radius,
+        ctx.gripper.friction,
+        ctx.metric_params.wrench,
+    )
+
+
+def _mass(ctx: ObjectContext, store: MetricStore, idx: np.ndarray) -> dict[str, np.ndarray]:
+    return mass_metrics(
+        ctx.subset(idx), store.points[idx], ctx.center_of_mass, ctx.mass, ctx.radius, ctx.gripper
+    )
+
+
+def _pads(ctx: ObjectContext, store: MetricStore, idx: np.ndarray) -> dict[str, np.ndarray]:
+    return pad_metrics(ctx.mesh, ctx.subset(idx), ctx.gripper)
+
+
+def _collision(ctx: ObjectContext, store: MetricStore, idx: np.ndarray) -> dict[str, np.ndarray]:
+    return collision_metrics(ctx.mesh, ctx.subset(idx), ctx.gripper)
+
+
+def _shape(ctx: ObjectContext, store: MetricStore, idx: np.ndarray) -> dict[str, np.ndarray]:
+    if "minor_angle" not in store.aux:
+        store.aux["minor_angle"] = np.array([footprint_minor_angle(ctx.mesh)])
+    return shape_metrics(ctx.subset(idx), float(store.aux["minor_angle"][0]))
+
+
+def _robust_priori(
+    ctx: ObjectContext, store: MetricStore, idx: np.ndarray
+) -> dict[str, np.ndarray]:
+    p = ctx.metric_params
+    offsets = robust_offsets(
+        ctx.rng("robust_priori"), p.robust_samples, p.position_sigma, p.angle_sigma
+    )
+    return robust_priori_metrics(ctx.mesh, ctx.subset(idx), ctx.gripper, offsets)
+
+
+def _trial(ctx: ObjectContext, store: MetricStore, idx: np.ndarray) -> dict[str, np.ndarray]:
+    grasps = ctx.subset(idx)
+    return ctx.world().run_trials(grasps.centers, grasps.phis, ctx.trial_params)
+
+
+def _shake(ctx: ObjectContext, store: MetricStore, idx: np.ndarray) -> dict[str, np.ndarray]:
+    grasps = ctx.subset(idx)
+    return ctx.world().run_trials(grasps.centers, grasps.phis, ctx.trial_params, shake=True)
+
+
+def trial_noises(ctx: ObjectContext) -> list[TrialNoise]:
+    """The N perturbations of the robust trials, the same for every candidate of an object."""
+    p = ctx.metric_params
+    rng = ctx.rng("robust_trials")
+    offsets = robust_offsets(rng, p.robust_trials, p.position_sigma, p.angle_sigma)
+    friction = rng.uniform(*p.friction_range, p.robust_trials)
+    mass = rng.uniform(*p.mass_range, p.robust_trials)
+    return [
+        TrialNoise(float(dx), float(dy), float(dphi), float(f), float(m))
+        for (dx, dy, dphi), f, m in zip(offsets, friction, mass, strict=True)
+    ]
+
+
+def _robust_trials(
+    ctx: ObjectContext, store: MetricStore, idx: np.ndarray
+) -> dict[str, np.ndarray]:
+    grasps = ctx.subset(idx)
+    world = ctx.world()
+    runs = [
+        world.run_trials(grasps.centers, grasps.phis, ctx.trial_params, noise=noise)
+        for noise in trial_noises(ctx)
+    ]
+    return {
+        "robust_success_rate": np.mean([r["sim_success"] for r in runs], axis=0),
+        "robust_slip_mean": np.mean([r["lift_slip"] for r in runs], axis=0),
+    }
+
+
+def _contrastive(ctx: ObjectContext, store: MetricStore, idx: np.ndarray) -> dict[str, np.ndarray]:
+    v = store.values
+    return {
+        "width_discrepancy": np.abs(v["grasp_width"][idx] - v["final_width"][idx]),
+        "center_shift": store.aux["center_shift_aux"][idx],
+        "closure_agreement": np.abs(v["robust_force_closure"][idx] - v["robust_success_rate"][idx]),
+    }
+
+
+GROUP_FUNCTIONS: dict[str, GroupFunction] = {
+    "contacts": _contacts,
+    "wrench": _wrench,
+    "mass": _mass,
+    "pads": _pads,
+    "collision": _collision,
+    "shape": _shape,
+    "robust_priori": _robust_priori,
+    "trial": _trial,
+    "shake": _shake,
+    "robust_trials": _robust_trials,
+    "contrastive": _contrastive,
+}
+assert set(GROUP_FUNCTIONS) == set(GROUP_SPECS)
