@@ -407,8 +407,9 @@ def metrics_markdown() -> str:
         "twice. Every metric is a float (booleans 0/1); a metric that was not computed, or "
         "is undefined for a grasp (no contact, no trial), is null, never 0. Symbols: `c` "
         "grasp centre, `φ` closing angle, `a` closing axis, `w_max` the gripper's maximum "
-        "opening, `μ` its friction. The measured cost of each group per candidate is in "
-        "`evaluator/group_costs.json` (`gmd bench metrics`).",
+        "opening, `μ` its friction. The measured cost of each group per candidate (timed "
+        "alone, without the groups it needs) is in `evaluator/group_costs.json` (`gmd bench "
+        "metrics`).",
         "",
         "| group | kind | metrics | needs |",
         "|---|---|---|---|",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import platform
 import time
 from typing import Any
@@ -9,6 +10,20 @@ from typing import Any
 import numpy as np
 
 from gmd.workers.physics import TrialParams
+
+
+def _machine() -> str:
+    """CPU model and core count, for the record next to every figure."""
+    model = platform.processor() or platform.machine()
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{model}, {os.cpu_count()} cores"
+
 
 RAW_STEPS = 2000
 STEPS_PER_TRIAL = sum(
@@ -93,7 +108,7 @@ def bench_trials(n_objects: int = 3, max_trials: int = 200, seed: int = 0) -> di
     raw_share = [r["trials_per_s"] * STEPS_PER_TRIAL / r["raw_steps_per_s"] for r in rows]
     return {
         "benchmark": "trials",
-        "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+        "machine": _machine(),
         "ray_backend": backend,
         "objects": rows,
         "trials_per_s_per_core_median": float(np.median(trial_rates)) if trial_rates else None,
@@ -206,7 +221,7 @@ def bench_metrics(n_objects: int = 3, seed: int = 0) -> dict[str, Any]:
         "benchmark": "metrics",
         "date": datetime.date.today().isoformat(),
         "command": f"gmd bench metrics --objects {n_objects} --seed {seed}",
-        "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+        "machine": _machine(),
         "ray_backend": backend,
         "objects": rows,
         "groups": groups,

@@ -130,3 +130,19 @@ def test_every_metric_is_finite_or_null(box):
     assert np.isnan(store.values["grasp_width"][1])
     assert store.values["sim_success"][1] == 0.0
     assert np.isnan(store.values["shake_slip"][1])
+
+
+def test_stores_of_two_objects_can_take_turns_in_one_physics_world(box, tmp_path, private_cache):
+    other = _prepare(
+        tmp_path, private_cache, trimesh.creation.box((0.05, 0.05, 0.03)), "flat", target_size=0.05
+    )
+    phis = [_short_axis(box), 0.4]
+    alone = _store(box, [(0.0, 0.0), (0.0, 0.01)], phis, z=0.02)
+    alone.compute("trial")
+    first = _store(box, [(0.0, 0.0), (0.0, 0.01)], phis, z=0.02)
+    second = _store(other, [(0.0, 0.0)], [0.0], z=0.015, object_id="flat")
+    first.compute("trial", [0])
+    second.compute("trial")
+    first.compute("trial", [1])
+    for name in GROUP_SPECS["trial"].names:
+        np.testing.assert_array_equal(first.values[name], alone.values[name], err_msg=name)

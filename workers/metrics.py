@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gmd.schema.metrics import GROUP_SPECS, METRIC_GROUPS, METRIC_NAMES
+from gmd.schema.metrics import GROUP_SPECS, METRIC_GROUPS, METRIC_NAMES, METRIC_TO_GROUP
 from gmd.workers.contacts import ContactResult, compute_contacts
 from gmd.workers.gripper import GripperSpec
 from gmd.workers.physics import TrialNoise, TrialParams, world_for
@@ -76,7 +76,6 @@ class ObjectContext:
 
     def __post_init__(self) -> None:
         self.radius = object_radius(self.mesh, self.center_of_mass)
-        self._world_ready = False
 
     def rng(self, purpose: str) -> np.random.Generator:
         """A generator fixed by the job seed, the object and the purpose, so a group's
@@ -85,11 +84,11 @@ class ObjectContext:
         return np.random.default_rng([self.seed, int.from_bytes(digest[:8], "little")])
 
     def world(self):
-        """This process's physics world with the object loaded (once per object)."""
+        """This process's physics world with this object loaded (reloaded only when another
+        object was loaded in between)."""
         world = world_for(self.gripper)
-        if not self._world_ready or world.object is None:
+        if not world.holds(self.collision_path, self.mass, self.body_pose):
             world.load_object(self.collision_path, self.mass, self.body_pose)
-            self._world_ready = True
         return world
 
     def subset(self, indices: np.ndarray) -> Candidates:
@@ -159,8 +158,6 @@ class MetricStore:
 
     def metric(self, name: str, indices: np.ndarray | None = None) -> np.ndarray:
         """Values of one metric, computing its group first where needed."""
-        from gmd.schema.metrics import METRIC_TO_GROUP
-
         self.compute(METRIC_TO_GROUP[name], indices)
         values = self.values[name]
         return values if indices is None else values[np.asarray(indices, np.int64)]

@@ -193,7 +193,13 @@ class PhysicsWorld:
         self._park_hand()
         self.object = self._create_body(collision_path, mass, pose)
         self.object_mass = mass
+        self.loaded = (collision_path, mass, np.asarray(pose, np.float64).tobytes())
         self.state = self.p.saveState(physicsClientId=self.client)
+
+    def holds(self, collision_path: str, mass: float, pose: np.ndarray) -> bool:
+        """Whether ``load_object`` was last called with these arguments."""
+        key = (collision_path, mass, np.asarray(pose, np.float64).tobytes())
+        return self.object is not None and self.loaded == key
 
     def _park_hand(self) -> None:
         p, c = self.p, self.client

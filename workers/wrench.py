@@ -253,14 +253,20 @@ def wrench_metrics(
 def _facets(maps, wrenches, lattice: _Lattice, friction: float, params: WrenchParams):
     """Epsilon, volume and whether the volume is exact, for grasps whose GWS holds 0."""
     system = wrenches[:, lattice.spanning]  # (b, K, 6, 6)
-    scale = np.prod(np.linalg.norm(system, axis=-1), axis=-1)
-    determinant = np.linalg.det(system)
-    regular = np.abs(determinant) > 1e-10 * scale
-    system[~regular] = np.eye(6)
-    normal = np.linalg.solve(system, np.ones((*system.shape[:-1], 1)))[..., 0]  # (b, K, 6)
-    support = normal @ wrenches.transpose(0, 2, 1)
-    tolerance = 1e-9 * np.maximum(1.0, np.abs(support).max(axis=-1))
-    valid = regular & np.all(support <= 1.0 + tolerance[..., None], axis=-1)
+    ones = np.ones((*system.shape[:-1], 1))
+    try:
+        normal = np.linalg.solve(system, ones)[..., 0]  # (b, K, 6): facet planes n.w = 1
+    except np.linalg.LinAlgError:  # an exactly singular candidate: set those aside first
+        singular = np.abs(np.linalg.det(system)) < 1e-300
+        system[singular] = np.eye(6)
+        normal = np.linalg.solve(system, ones)[..., 0]
+        normal[singular] = np.inf
+    # A candidate whose points do not fix a plane gives an arbitrary one. That is harmless:
+    # any plane with every primitive on its inner side lies at least epsilon from the
+    # origin, so it cannot lower the minimum, and its cone volume below is exactly zero.
+    with np.errstate(invalid="ignore", over="ignore"):
+        support = normal @ wrenches.transpose(0, 2, 1)
+        valid = np.all(support <= 1.0 + 1e-9, axis=-1)
     distance = np.where(valid, 1.0 / np.linalg.norm(normal, axis=-1), np.inf)
     epsilon = distance.min(axis=1)
     epsilon[~np.isfinite(epsilon)] = 0.0
