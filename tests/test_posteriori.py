@@ -146,3 +146,37 @@ def test_stores_of_two_objects_can_take_turns_in_one_physics_world(box, tmp_path
     first.compute("trial", [1])
     for name in GROUP_SPECS["trial"].names:
         np.testing.assert_array_equal(first.values[name], alone.values[name], err_msg=name)
+
+
+def test_a_jaw_enters_the_mug_where_its_convex_hull_is_solid(tmp_path, private_cache):
+    from gmd.workers.contacts import compute_contacts
+    from gmd.workers.corpus import demo_corpus
+    from gmd.workers.priori import collision_metrics
+    from gmd.workers.sampling import sample_candidates
+
+    entry = next(e for e in demo_corpus() if e.object_id == "objects/mug.urdf")
+    mug = prepare_object(load_mesh(entry.path), GRIPPER, cache_dir=private_cache)
+    hull = mug.mesh.convex_hull
+    grasps = sample_candidates(mug.mesh.bounds, GRIPPER.max_opening)
+    contacts = compute_contacts(mug.mesh, grasps, GRIPPER).metrics
+    closure = contacts["force_closure"] == 1
+    clear = collision_metrics(mug.mesh, grasps, GRIPPER)["approach_clearance"]
+    blocked = collision_metrics(hull, grasps, GRIPPER)["approach_clearance"]
+    # Jaws that descend freely into the mug (inside the cup or the handle's opening) where
+    # its hull is solid.
+    inside = np.flatnonzero(closure & (clear > 0.003) & (blocked < -0.005))
+    assert len(inside) > 0
+    # The narrowest of them: jaws that would pinch a wall or the handle.
+    chosen = inside[np.argsort(contacts["grasp_width"][inside])[:20]]
+    world = world_for(GRIPPER)
+    world.load_object(mug.collision_path, mug.mass, mug.body_pose)
+    concave = world.run_trials(grasps.centers[chosen], grasps.phis[chosen])
+    hull_path = tmp_path / "mug-hull.obj"
+    hull.apply_transform(np.linalg.inv(mug.body_pose)).export(hull_path)
+    world.load_object(str(hull_path), mug.mass, mug.body_pose)
+    convex = world.run_trials(grasps.centers[chosen], grasps.phis[chosen])
+    # Through the decomposition some jaws close on a wall or the handle (a gap of a
+    # centimetre or two); on the hull none of them gets that far.
+    pinched = concave["final_width"] < 0.025
+    assert pinched.any()
+    assert np.all(convex["final_width"][pinched] > concave["final_width"][pinched] + 0.02)
