@@ -10,7 +10,7 @@ import pyarrow as pa
 
 from gmd.schema.metrics import METRIC_SPECS
 
-SCHEMA_VERSION = "1.0"
+SCHEMA_VERSION = "1.1"  # 1.1: objects.cpu_seconds
 
 # Stages that decide a label. ``provisional`` is the force-closure-and-sim-success rule
 # used until a trained evaluator labels; ``coarse`` and ``fine`` are the evaluator's stages.
@@ -74,6 +74,7 @@ OBJECTS_SCHEMA = pa.schema(
         _field("n_negative", pa.int64(), "", "negative grasps kept", True),
         _field("n_trials", pa.int64(), "", "physics trials run", True),
         _field("seconds", pa.float64(), "s", "wall time spent on the object", True),
+        _field("cpu_seconds", pa.float64(), "s", "CPU time the worker spent on it", True),
     ],
     metadata={"schema_version": SCHEMA_VERSION, "table": "objects"},
 )

@@ -1,4 +1,4 @@
-"""The ``gmd`` command line: run a job locally or on a cluster, and preview a dataset."""
+"""The ``gmd`` command line: run jobs, preview datasets, benchmarks, and the evaluator commands."""
 
 from __future__ import annotations
 
@@ -36,6 +36,12 @@ def _run_parser(commands) -> None:
     run.add_argument("--seed", type=int, default=0)
     run.add_argument("--cache-dir", default=None, help="preparation cache (~/.cache/gmd)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.add_argument(
+        "--evaluator",
+        default="default",
+        help="evaluator directory, 'default' (the shipped one) or 'provisional' (force "
+        "closure and simulated success, no evaluator)",
+    )
     run.add_argument(
         "--exhaustive",
         action="store_true",
@@ -88,6 +94,25 @@ def _bench_parser(commands) -> None:
     )
     metrics.add_argument("--json", action="store_true", help="print the full JSON report")
     metrics.set_defaults(handler=_cmd_bench_metrics)
+    lazy = kinds.add_parser(
+        "lazy", help="the lazy evaluator against exhaustive metrics on the same objects"
+    )
+    lazy.add_argument("--objects", type=int, default=3, help="demo objects (default 3)")
+    lazy.add_argument("--grid-step", type=float, default=0.01, help="m (0.01)")
+    lazy.add_argument("--angles", type=int, default=10, help="grasp angles (10)")
+    lazy.add_argument("--evaluator", default="default", help="evaluator directory")
+    lazy.add_argument("--seed", type=int, default=0)
+    lazy.set_defaults(handler=_cmd_bench_lazy)
+
+
+def _cmd_bench_lazy(args) -> int:
+    from gmd.services.bench import bench_lazy
+
+    if args.objects < 1:
+        raise ValueError("--objects must be at least 1")
+    report = bench_lazy(args.objects, args.grid_step, args.angles, args.evaluator, args.seed)
+    print(json.dumps(report, indent=2))
+    return 0
 
 
 def _cmd_bench_metrics(args) -> int:
@@ -145,6 +170,7 @@ def _params_from_args(args):
         seed=args.seed,
         shard_size=args.shard_size,
         groups=_groups_from_args(args),
+        evaluator=args.evaluator,
     )
 
 
@@ -236,6 +262,9 @@ def build_parser() -> argparse.ArgumentParser:
     _run_parser(commands)
     _preview_parser(commands)
     _bench_parser(commands)
+    from gmd.services.evaluator_cli import register
+
+    register(commands)
     return parser
 
 

@@ -15,9 +15,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from gmd.evaluator.model import Evaluator
 from gmd.schema.writer import commit_shard, create_dataset, read_manifest, remove_stale_temps
 from gmd.workers.corpus import CorpusEntry
-from gmd.workers.pipeline import JobParams, process_shard
+from gmd.workers.pipeline import PROVISIONAL, JobParams, evaluator_path, process_shard
 
 # Workers are recycled after this many shard tasks: PyBullet and GL contexts leak memory.
 TASKS_PER_WORKER = 20
@@ -65,6 +66,19 @@ def shard_plan(entries: list[CorpusEntry], shard_size: int) -> list[tuple[str, l
     ]
 
 
+def describe_evaluator(name: str) -> dict[str, Any]:
+    """Id, content hash and path of the evaluator a job labels with, verified by loading it."""
+    if name == PROVISIONAL:
+        return {"id": PROVISIONAL}
+    path = evaluator_path(name)
+    evaluator = Evaluator.load(path)
+    return {
+        "id": evaluator.evaluator_id,
+        "content_hash": evaluator.content_hash,
+        "path": str(path),
+    }
+
+
 def init_ray(workers: int | None, address: str | None) -> None:
     import ray
 
@@ -95,8 +109,14 @@ def run_job(
     import ray
 
     out = Path(out).resolve()
-    job = {"params": params.to_dict(), "objects": [e.object_id for e in entries]}
-    create_dataset(out, job=job, gripper=params.gripper.to_dict(), evaluator={"id": "provisional"})
+    evaluator = describe_evaluator(params.evaluator)
+    job = {
+        "params": params.to_dict(),
+        "objects": [e.object_id for e in entries],
+        # A changed evaluator is another job, even under the same name.
+        "evaluator_hash": evaluator.get("content_hash"),
+    }
+    create_dataset(out, job=job, gripper=params.gripper.to_dict(), evaluator=evaluator)
     remove_stale_temps(out)
     committed = read_manifest(out)["shards"]
     plan = shard_plan(entries, params.shard_size)

@@ -3,8 +3,10 @@ import subprocess
 import sys
 
 import numpy as np
+import pyarrow as pa
 import pytest
 
+from gmd.evaluator.model import default_evaluator_path
 from gmd.schema import open_dataset
 from gmd.schema.metrics import GROUP_SPECS, METRIC_GROUPS, METRIC_NAMES
 from gmd.services.cli import main
@@ -67,15 +69,23 @@ def test_demo_run_gives_positives_negatives_images_and_a_preview(ray_session, tm
     assert (
         objects.column("n_positive").to_numpy() >= objects.column("n_negative").to_numpy()
     ).all()
-    assert set(grasps.column("stage").to_pylist()) == {"provisional"}
-    # Every positive is in force closure and succeeded in simulation; trial metrics are
-    # null exactly where no trial was run.
-    positive = grasps.filter(grasps.column("label").to_numpy() == 1)
-    assert set(positive.column("force_closure").to_pylist()) == {1.0}
-    assert set(positive.column("sim_success").to_pylist()) == {1.0}
-    no_closure = grasps.filter(grasps.column("force_closure").to_numpy() == 0)
-    assert no_closure.column("sim_success").null_count == no_closure.num_rows
-    assert grasps.column("epsilon_quality").null_count == grasps.num_rows
+    # Labelled by the shipped evaluator: coarse rejections, and fine decisions where the
+    # coarse stage passed a grasp, which then has the fine probabilities and all metrics.
+    stages = np.asarray(grasps.column("stage").to_pylist())
+    assert set(stages) == {"coarse", "fine"}
+    assert set(stages[labels == 1]) == {"fine"}
+    p_xgb = grasps.column("p_xgb").to_numpy(zero_copy_only=False)
+    assert np.array_equal(np.isfinite(p_xgb), stages == "fine")
+    manifest = json.loads((out / "manifest.json").read_text())
+    thresholds = json.loads((default_evaluator_path() / "manifest.json").read_text())
+    assert manifest["evaluator"]["id"] == "default"
+    assert manifest["evaluator"]["content_hash"] == thresholds["content_hash"]
+    assert np.all(p_xgb[labels == 1] >= thresholds["thresholds"]["xgb"] - 1e-6)
+    fine = grasps.filter(pa.array(stages == "fine"))
+    for name in ALWAYS_DEFINED:
+        assert fine.column(name).null_count == 0, name
+    # Negatives come from both stages.
+    assert {"coarse", "fine"} <= set(stages[labels == 0])
     on_object = []
     for record in ds.iter_images():
         assert record.depth.shape == (160, 160)
@@ -90,8 +100,6 @@ def test_demo_run_gives_positives_negatives_images_and_a_preview(ray_session, tm
         table = _table_depth(record, rows, cols)
         on_object.extend(record.depth[rows, cols] < table - 0.5 * centre_depth)
     assert np.mean(on_object) > 0.9
-    manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["evaluator"] == {"id": "provisional"}
     assert manifest["gripper"]["max_opening"] == 0.10
 
     # The same command again resumes: nothing is redone, nothing duplicated.
@@ -102,6 +110,26 @@ def test_demo_run_gives_positives_negatives_images_and_a_preview(ray_session, tm
     assert again["shards_committed"] == 0 and again["shards_already_committed"] == 2
     assert again["grasps"] == summary["grasps"] and again["positives"] == summary["positives"]
     assert open_dataset(str(out)).grasps().num_rows == grasps.num_rows
+
+
+def test_provisional_labels_need_force_closure_and_a_successful_trial(
+    ray_session, tmp_path, capsys
+):
+    out = tmp_path / "provisional"
+    code, summary, _ = _run(
+        capsys, "--demo", "--limit", "1", "--evaluator", "provisional", "--out", str(out), *QUICK
+    )
+    assert code == 0 and summary["positives"] > 0
+    grasps = open_dataset(str(out)).grasps()
+    assert set(grasps.column("stage").to_pylist()) == {"provisional"}
+    positive = grasps.filter(grasps.column("label").to_numpy() == 1)
+    assert set(positive.column("force_closure").to_pylist()) == {1.0}
+    assert set(positive.column("sim_success").to_pylist()) == {1.0}
+    # Trial metrics are null exactly where no trial was run.
+    no_closure = grasps.filter(grasps.column("force_closure").to_numpy() == 0)
+    assert no_closure.column("sim_success").null_count == no_closure.num_rows
+    assert grasps.column("epsilon_quality").null_count == grasps.num_rows
+    assert json.loads((out / "manifest.json").read_text())["evaluator"] == {"id": "provisional"}
 
 
 def test_a_broken_mesh_fails_alone(ray_session, tmp_path, capsys):
@@ -189,3 +217,16 @@ def test_metrics_option_computes_only_the_groups_asked_for(ray_session, tmp_path
     assert grasps.column("sim_success").null_count == grasps.num_rows
     code, _, err = _run(capsys, "--demo", "--metrics", "friction", "--out", str(tmp_path / "x"))
     assert code == 2 and "unknown metric group 'friction'" in err
+
+
+def test_lazy_labels_equal_exhaustive_labels_with_fewer_trials():
+    from gmd.services.bench import bench_lazy
+
+    report = bench_lazy(n_objects=1, grid_step=0.02, n_angles=6)
+    row = report["objects"][0]
+    # The lazy walk and the fill-in see exactly the metrics exhaustive mode computes.
+    assert report["label_agreement"] == 1.0
+    assert row["trials_lazy"] < row["trials_exhaustive"]
+    assert row["group_computations_lazy"] < row["group_computations_exhaustive"]
+    assert row["positives_lazy"] == row["positives_exhaustive"]
+    assert row["coarse_recall"] is None or 0.0 <= row["coarse_recall"] <= 1.0

@@ -162,12 +162,22 @@ class MetricStore:
         values = self.values[name]
         return values if indices is None else values[np.asarray(indices, np.int64)]
 
-    def compute_all(self, groups: Iterable[str]) -> None:
-        """Every candidate gets ``groups`` (exhaustive mode); shake first, as it yields the
-        nominal trial too."""
+    def compute_all(self, groups: Iterable[str], indices: np.ndarray | None = None) -> None:
+        """``groups`` for ``indices`` (default every candidate); shake first, as it yields
+        the nominal trial too."""
         ordered = sorted(groups, key=lambda g: (g != "shake", list(GROUP_SPECS).index(g)))
         for group in ordered:
-            self.compute(group)
+            self.compute(group, indices)
+
+    def matrix(self, indices: np.ndarray | None = None) -> np.ndarray:
+        """(k, 36) float64 metric vectors in registry order, NaN where not computed."""
+        rows = slice(None) if indices is None else np.asarray(indices, np.int64)
+        return np.column_stack([self.values[name][rows] for name in METRIC_NAMES])
+
+    def group_values(self, group: str, indices: np.ndarray) -> dict[str, np.ndarray]:
+        """The lazy engine's callable: compute ``group`` where missing, return its values."""
+        self.compute(group, indices)
+        return {name: self.values[name][indices] for name in METRIC_GROUPS[group]}
 
     def _store(self, indices: np.ndarray, results: dict[str, np.ndarray]) -> None:
         for name, values in results.items():

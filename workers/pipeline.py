@@ -19,9 +19,11 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from gmd.evaluator.labelling import balance, provisional_labels
+from gmd.evaluator.labelling import COARSE, FINE, balance, provisional_labels
+from gmd.evaluator.lazy import walk
+from gmd.evaluator.model import FEATURE_GROUPS, Evaluator, default_evaluator_path
 from gmd.schema.conventions import project_grasps, wrap_angle
-from gmd.schema.metrics import METRIC_NAMES
+from gmd.schema.metrics import GROUP_SPECS, METRIC_NAMES
 from gmd.schema.tables import GRASPS_SCHEMA, OBJECTS_SCHEMA
 from gmd.schema.writer import new_temp_shard, write_shard_files
 from gmd.workers.contacts import centre_on_contacts, compute_contacts
@@ -32,7 +34,10 @@ from gmd.workers.metrics import MetricParams, MetricStore, ObjectContext
 from gmd.workers.physics import TrialParams
 from gmd.workers.preparation import PrepareParams, prepare_object
 from gmd.workers.rendering import CameraParams, renderer_for, sample_cameras
-from gmd.workers.sampling import SamplingParams, sample_candidates
+from gmd.workers.sampling import Candidates, SamplingParams, sample_candidates
+
+PROVISIONAL = "provisional"
+DEFAULT_EVALUATOR = "default"
 
 
 @dataclass(frozen=True)
@@ -51,6 +56,9 @@ class JobParams:
     # Groups computed for every candidate, every candidate kept (exhaustive / analysis
     # runs); empty means the labelling pipeline computes only what its labels need.
     groups: tuple[str, ...] = ()
+    # "default" (the shipped evaluator), an evaluator directory, or "provisional" (force
+    # closure and nominal success, no evaluator).
+    evaluator: str = DEFAULT_EVALUATOR
 
     @property
     def exhaustive(self) -> bool:
@@ -91,6 +99,20 @@ class ObjectResult:
     grasps: dict[str, np.ndarray] | None = None  # columns, rows of all images
 
 
+_EVALUATORS: dict[str, Evaluator] = {}
+
+
+def evaluator_path(name: str) -> Path:
+    return default_evaluator_path() if name == DEFAULT_EVALUATOR else Path(name)
+
+
+def evaluator_for(name: str) -> Evaluator:
+    """This process's copy of an evaluator, loaded (and verified) on first use."""
+    if name not in _EVALUATORS:
+        _EVALUATORS[name] = Evaluator.load(evaluator_path(name))
+    return _EVALUATORS[name]
+
+
 def object_rng(seed: int, object_id: str) -> np.random.Generator:
     """A generator that depends only on the job seed and the object, not on sharding."""
     digest = hashlib.sha256(object_id.encode()).digest()
@@ -101,7 +123,7 @@ def process_object(
     entry: CorpusEntry, params: JobParams, cache_dir: Path | None = None
 ) -> ObjectResult:
     """Run the whole pipeline for one object; failures come back as a failed row."""
-    started = time.perf_counter()
+    started, cpu_started = time.perf_counter(), time.process_time()
     row: dict[str, Any] = {"object_id": entry.object_id, "source": entry.path, "status": "ok"}
     try:
         result = _annotate(entry, params, cache_dir, row)
@@ -116,19 +138,30 @@ def process_object(
         )
         result = ObjectResult(row)
     row["seconds"] = time.perf_counter() - started
+    row["cpu_seconds"] = time.process_time() - cpu_started
     return result
 
 
-def _annotate(
+@dataclass
+class ObjectMetrics:
+    """One prepared object's grasps and their metric store, before labelling."""
+
+    prepared: Any
+    sampled: Candidates
+    candidates: Candidates
+    sampled_id: np.ndarray
+    store: MetricStore
+
+
+def object_metrics(
     entry: CorpusEntry, params: JobParams, cache_dir: Path | None, row: dict[str, Any]
-) -> ObjectResult:
+) -> ObjectMetrics:
+    """Load, prepare, sample, compute contacts and centre: a store ready for any metric."""
     gripper = params.gripper
-    rng = object_rng(params.seed, entry.object_id)
     loaded = load_mesh(entry.path, params.limits)
     row["content_hash"] = loaded.content_hash
     prepared = prepare_object(loaded, gripper, params.prepare, cache_dir)
     row.update(scale=prepared.scale, pose=prepared.pose.ravel().tolist(), mass=prepared.mass)
-
     sampled = sample_candidates(prepared.mesh.bounds, gripper.max_opening, params.sampling)
     contacts = compute_contacts(prepared.mesh, sampled, gripper)
     candidates, contacts, sampled_id = centre_on_contacts(prepared.mesh, sampled, contacts, gripper)
@@ -145,19 +178,74 @@ def _annotate(
         seed=params.seed,
         object_id=entry.object_id,
     )
-    store = MetricStore(context, contacts)
+    return ObjectMetrics(prepared, sampled, candidates, sampled_id, MetricStore(context, contacts))
+
+
+def label_grasps(store: MetricStore, params: JobParams) -> dict[str, np.ndarray]:
+    """Label every candidate of an object: the evaluator, lazily, or the provisional rule.
+
+    Returns
+    -------
+    columns : dict with ``label`` (n,) int8, ``stage`` (n,) object, ``rejected_by`` (n,)
+        object ("coarse"/"fine" for negatives), ``p_xgb`` and ``p_svm`` (n,) float64
+    """
+    n = len(store)
+    evaluator = None if params.evaluator == PROVISIONAL else evaluator_for(params.evaluator)
+    complete = params.exhaustive and set(params.groups) == set(GROUP_SPECS)
     if params.exhaustive:
         store.compute_all(params.groups)
+    if evaluator is None or (params.exhaustive and not complete):
+        if not params.exhaustive:
+            # Only candidates in force closure can pass the provisional rule.
+            store.compute("trial", np.flatnonzero(store.values["force_closure"] == 1))
+        labels, rejected_by = provisional_labels(store.values)
+        nan = np.full(n, np.nan)
+        return {
+            "label": labels,
+            "stage": np.full(n, PROVISIONAL, object),
+            "rejected_by": rejected_by,
+            "p_xgb": nan,
+            "p_svm": nan.copy(),
+        }
+    if complete:
+        decided = evaluator.decide(store.matrix())
+    else:
+        coarse = walk(evaluator.tree, list(METRIC_NAMES), FEATURE_GROUPS, n, store.group_values)
+        positive = np.flatnonzero(coarse.label == 1)
+        # Supplementary fill-in: coarse positives get all 36 metrics for the fine stage.
+        store.compute_all(GROUP_SPECS, positive)
+        p_xgb, p_svm = np.full(n, np.nan), np.full(n, np.nan)
+        p_xgb[positive], p_svm[positive] = evaluator.fine.probabilities(store.matrix(positive))
+        label = np.zeros(n, np.int8)
+        label[positive] = evaluator.fine.accept(p_xgb[positive], p_svm[positive])
+        stage = np.full(n, COARSE, object)
+        stage[positive] = FINE
+        decided = {"label": label, "stage": stage, "p_xgb": p_xgb, "p_svm": p_svm}
+    decided["rejected_by"] = np.where(decided["label"] == 1, "", decided["stage"]).astype(object)
+    return decided
+
+
+def _annotate(
+    entry: CorpusEntry, params: JobParams, cache_dir: Path | None, row: dict[str, Any]
+) -> ObjectResult:
+    gripper = params.gripper
+    rng = object_rng(params.seed, entry.object_id)
+    found = object_metrics(entry, params, cache_dir, row)
+    prepared, candidates, sampled_id, store = (
+        found.prepared,
+        found.candidates,
+        found.sampled_id,
+        found.store,
+    )
+    decided = label_grasps(store, params)
+    labels = decided["label"]
+    if params.exhaustive:
         keep = np.arange(len(candidates))
     else:
-        # Trials are costly: only candidates in force closure can pass the provisional rule.
-        store.compute("trial", np.flatnonzero(store.values["force_closure"] == 1))
+        keep = balance(labels, decided["rejected_by"], rng)
     metrics = store.values
-    labels, rejected_by = provisional_labels(metrics)
-    if not params.exhaustive:
-        keep = balance(labels, rejected_by, rng)
     row.update(
-        n_candidates=len(sampled),
+        n_candidates=len(found.sampled),
         n_unique=len(candidates),
         n_positive=int(labels[keep].sum()),
         n_negative=int(len(keep) - labels[keep].sum()),
@@ -189,6 +277,9 @@ def _annotate(
             "phi": wrap_angle(phis),
             "width": widths,
             "label": labels[keep],
+            "stage": decided["stage"][keep],
+            "p_xgb": decided["p_xgb"][keep],
+            "p_svm": decided["p_svm"][keep],
             **{name: metrics[name][keep] for name in METRIC_NAMES},
         }
         for key, values in per_image.items():
@@ -272,15 +363,12 @@ def _grasp_table(parts: list[dict[str, np.ndarray]]) -> pa.Table:
     if not parts:
         return GRASPS_SCHEMA.empty_table()
     merged = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
-    n = len(merged["image_id"])
     arrays = []
     for schema_field in GRASPS_SCHEMA:
         name = schema_field.name
         if name == "stage":
-            values = pa.array(["provisional"] * n).dictionary_encode().cast(schema_field.type)
-        elif name in ("p_xgb", "p_svm"):
-            values = pa.nulls(n, schema_field.type)
-        elif name in METRIC_NAMES:
+            values = pa.array(merged[name].astype(str)).dictionary_encode().cast(schema_field.type)
+        elif name in METRIC_NAMES or name in ("p_xgb", "p_svm"):
             # NaN means "not computed" in memory; on disk it is a null, as the format says.
             column = merged[name]
             values = pa.array(column, schema_field.type, mask=np.isnan(column))

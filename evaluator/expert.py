@@ -1,0 +1,215 @@
+"""Expert sets: labelled grasp candidates the evaluator learns from.
+
+An expert set is one Parquet file (``EXPERT_SCHEMA``): per row an object, a grasp pose in
+that object's prepared world frame, a label, who gave it (``annotator``) and how
+(``origin``), and the 36 metrics (null where not yet computed). The automatic reference
+protocol below labels exhaustive-mode candidates conservatively; its rows carry
+``origin = "reference-auto"`` and ``annotator = "gmd-reference-protocol"`` and are never to
+be read as human labels.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.csv as pa_csv
+import pyarrow.parquet as pq
+
+from gmd.schema.metrics import METRIC_NAMES, METRIC_SPECS
+
+EXPERT_SET_VERSION = "1.0"
+ORIGINS = ("reference-auto", "labelling-page", "import")
+REFERENCE_ANNOTATOR = "gmd-reference-protocol"
+
+
+def _field(name, dtype, meaning, nullable=False, unit=""):
+    return pa.field(name, dtype, nullable, metadata={"unit": unit, "meaning": meaning})
+
+
+EXPERT_SCHEMA = pa.schema(
+    [
+        _field("object_id", pa.string(), "object id within the corpus"),
+        _field("source", pa.string(), "path or URL of the object's mesh or URDF", True),
+        _field("x", pa.float64(), "grasp centre, prepared world frame", unit="m"),
+        _field("y", pa.float64(), "grasp centre, prepared world frame", unit="m"),
+        _field("z", pa.float64(), "grasp plane height above the table", unit="m"),
+        _field("phi", pa.float64(), "closing axis from +x towards +y", unit="rad"),
+        _field("label", pa.int8(), "1 = good grasp, 0 = bad grasp"),
+        _field("annotator", pa.string(), "who labelled it (a person, or the protocol)"),
+        _field("origin", pa.string(), "how: " + "/".join(ORIGINS)),
+        _field("stratum", pa.string(), "reference protocol stratum, else null", True),
+    ]
+    + [
+        _field(m.name, pa.float64(), f"metric {m.name}; null = not computed", True, m.unit)
+        for m in METRIC_SPECS.values()
+    ],
+    metadata={"expert_set_version": EXPERT_SET_VERSION},
+)
+REQUIRED = ("object_id", "x", "y", "z", "phi", "label")
+
+
+class ExpertSetError(ValueError):
+    """An expert-set file that cannot be used, with the reason."""
+
+
+# -- the automatic reference protocol ----------------------------------------------------------
+
+# Positive: it survives everything we can throw at it in simulation and analysis.
+POSITIVE_RULE = (
+    "force_closure = 1, robust_success_rate >= 0.8, shake_success = 1, twist_success = 1 "
+    "and center_distance <= 0.5 (a central grasp)"
+)
+# Negative: it fails outright, or it holds only when nothing goes wrong.
+NEGATIVE_RULE = (
+    "not positive, and sim_success = 0, or robust_success_rate <= 0.4, or shake_success = 0"
+)
+
+
+def reference_labels(metrics: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The conservative reference label of fully computed candidates.
+
+    Returns
+    -------
+    labels : (n,) int8, 1 positive, 0 negative, -1 ambiguous (left out of the set)
+    strata : (n,) object, "positive", "hard-negative" (in force closure or successful in
+        the nominal trial, yet fragile), "easy-negative" (neither) or "ambiguous"
+    """
+    m = {k: np.asarray(v, np.float64) for k, v in metrics.items()}
+    with np.errstate(invalid="ignore"):
+        positive = (
+            (m["force_closure"] == 1)
+            & (m["robust_success_rate"] >= 0.8)
+            & (m["shake_success"] == 1)
+            & (m["twist_success"] == 1)
+            & (m["center_distance"] <= 0.5)
+        )
+        negative = ~positive & (
+            (m["sim_success"] == 0) | (m["robust_success_rate"] <= 0.4) | (m["shake_success"] == 0)
+        )
+        plausible = (m["force_closure"] == 1) | (m["sim_success"] == 1)
+    labels = np.where(positive, 1, np.where(negative, 0, -1)).astype(np.int8)
+    strata = np.where(
+        positive,
+        "positive",
+        np.where(negative, np.where(plausible, "hard-negative", "easy-negative"), "ambiguous"),
+    ).astype(object)
+    return labels, strata
+
+
+def stratified_pick(strata: np.ndarray, per_stratum: dict[str, int], rng) -> np.ndarray:
+    """Indices with at most ``per_stratum[s]`` rows of each stratum, drawn with ``rng``."""
+    chosen = []
+    for stratum, size in per_stratum.items():
+        rows = np.flatnonzero(strata == stratum)
+        chosen.append(rng.choice(rows, size=min(size, len(rows)), replace=False))
+    return np.sort(np.concatenate(chosen).astype(np.int64)) if chosen else np.zeros(0, np.int64)
+
+
+# -- files -------------------------------------------------------------------------------------
+
+
+def expert_table(columns: dict[str, np.ndarray | list], metadata: dict | None = None) -> pa.Table:
+    """An expert-set table from columns; missing optional columns become null."""
+    n = len(columns["object_id"])
+    arrays = []
+    for field in EXPERT_SCHEMA:
+        if field.name in columns:
+            values = columns[field.name]
+            if pa.types.is_floating(field.type):
+                values = np.asarray(values, np.float64)
+                arrays.append(pa.array(values, field.type, mask=np.isnan(values)))
+            else:
+                arrays.append(pa.array(values).cast(field.type))
+        elif field.nullable:
+            arrays.append(pa.nulls(n, field.type))
+        else:
+            raise ExpertSetError(f"expert set lacks the column {field.name!r}")
+    schema = EXPERT_SCHEMA
+    if metadata:
+        schema = schema.with_metadata(
+            {**EXPERT_SCHEMA.metadata, b"gmd": json.dumps(metadata).encode()}
+        )
+    return pa.Table.from_arrays(arrays, schema=schema)
+
+
+def read_expert_set(path: str | Path) -> pa.Table:
+    """Read an expert set from Parquet, or import one from CSV or foreign Parquet.
+
+    A file only needs ``object_id, x, y, z, phi, label``; ``annotator`` defaults to the
+    file name, ``origin`` to "import", metrics to null. Labels must be 0 or 1.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ExpertSetError(f"no expert set at {path}")
+    try:
+        if path.suffix.lower() == ".csv":
+            table = pa_csv.read_csv(path)
+        elif path.suffix.lower() == ".parquet":
+            table = pq.read_table(path)
+        else:
+            raise ExpertSetError(f"{path}: expert sets are .csv or .parquet files")
+    except pa.ArrowInvalid as error:
+        raise ExpertSetError(f"{path} cannot be read: {error}") from error
+    missing = [c for c in REQUIRED if c not in table.column_names]
+    if missing:
+        raise ExpertSetError(f"{path} lacks the columns {', '.join(missing)}")
+    n = table.num_rows
+    columns: dict[str, object] = {}
+    for name in table.column_names:
+        if name in EXPERT_SCHEMA.names:
+            column = table.column(name)
+            if pa.types.is_floating(EXPERT_SCHEMA.field(name).type):
+                try:
+                    column = column.cast(pa.float64())
+                except pa.ArrowInvalid as error:
+                    raise ExpertSetError(f"{path}: column {name} is not numeric") from error
+                columns[name] = column.to_numpy(zero_copy_only=False)
+            else:
+                columns[name] = column.to_pylist()
+    labels = np.asarray(columns["label"])
+    try:
+        labels = labels.astype(np.int64)
+    except (TypeError, ValueError) as error:
+        raise ExpertSetError(f"{path}: labels must be 0 or 1") from error
+    if not np.isin(labels, (0, 1)).all():
+        raise ExpertSetError(f"{path}: labels must be 0 or 1, found {sorted(set(labels) - {0, 1})}")
+    columns["label"] = labels.astype(np.int8)
+    for name in ("x", "y", "z", "phi"):
+        if not np.isfinite(columns[name]).all():
+            raise ExpertSetError(f"{path}: column {name} has missing or non-finite values")
+    columns.setdefault("annotator", [path.stem] * n)
+    columns.setdefault("origin", ["import"] * n)
+    bad_origin = set(columns["origin"]) - set(ORIGINS)
+    if bad_origin:
+        raise ExpertSetError(f"{path}: unknown origin {sorted(bad_origin)}; use {ORIGINS}")
+    metadata = None
+    if table.schema.metadata and b"gmd" in table.schema.metadata:
+        metadata = json.loads(table.schema.metadata[b"gmd"])
+    return expert_table(columns, metadata)
+
+
+def expert_metrics(table: pa.Table) -> np.ndarray:
+    """(n, 36) float64 metric matrix, NaN for nulls, in registry order."""
+    return np.column_stack(
+        [
+            table.column(name).to_numpy(zero_copy_only=False).astype(np.float64)
+            for name in METRIC_NAMES
+        ]
+    )
+
+
+def write_expert_set(table: pa.Table, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temp = path.with_name(f".{path.name}.tmp")
+    pq.write_table(table, temp)
+    temp.replace(path)
+    return path
+
+
+def default_reference_path() -> Path:
+    """The bundled automatic reference set (demo corpus, default gripper)."""
+    return Path(__file__).with_name("reference") / "reference-demo.parquet"

@@ -1,0 +1,184 @@
+"""The evaluator's commands: ``gmd expert-set``, ``gmd train-evaluator``, ``gmd evaluator``."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def register(commands) -> None:
+    expert = commands.add_parser("expert-set", help="build or import expert sets")
+    kinds = expert.add_subparsers(dest="expert_command", required=True)
+    reference = kinds.add_parser(
+        "reference",
+        help="the automatic, conservative reference set (not human labels) of a corpus",
+    )
+    reference.add_argument("corpus", nargs="?", help="directory of meshes/URDFs, or a manifest")
+    reference.add_argument("--demo", action="store_true", help="the bundled demo corpus")
+    reference.add_argument("--out", required=True, help="Parquet file to write")
+    reference.add_argument(
+        "--pool", type=int, default=240, help="grasps per object given all 36 metrics (240)"
+    )
+    reference.add_argument("--limit", type=int, default=None, help="only the first N objects")
+    reference.add_argument("--workers", type=int, default=None, help="local Ray CPUs")
+    reference.add_argument("--address", default=None, help="existing Ray cluster")
+    reference.add_argument("--grid-step", type=float, default=0.005, help="m (0.005)")
+    reference.add_argument("--angles", type=int, default=20, help="grasp angles (20)")
+    reference.add_argument("--seed", type=int, default=0)
+    reference.add_argument("--cache-dir", default=None)
+    reference.set_defaults(handler=_cmd_reference)
+
+    imported = kinds.add_parser("import", help="check a CSV or Parquet of expert labels")
+    imported.add_argument("file", help="CSV or Parquet with object_id, x, y, z, phi, label")
+    imported.add_argument("--out", required=True, help="expert-set Parquet to write")
+    imported.set_defaults(handler=_cmd_import)
+
+    train = commands.add_parser("train-evaluator", help="train both stages on an expert set")
+    train.add_argument("expert_set", help="expert-set Parquet with the 36 metrics")
+    train.add_argument("--out", required=True, help="evaluator directory to write")
+    _training_options(train)
+    train.set_defaults(handler=_cmd_train)
+
+    evaluator = commands.add_parser("evaluator", help="inspect and compare evaluators")
+    actions = evaluator.add_subparsers(dest="evaluator_command", required=True)
+    report = actions.add_parser(
+        "report", help="coarse, fine, epsilon-only and sim-success-only on held-out objects"
+    )
+    report.add_argument(
+        "expert_set", nargs="?", default=None, help="expert set (default: the shipped reference)"
+    )
+    report.add_argument("--test-fraction", type=float, default=0.3, help="objects held out")
+    report.add_argument("--json", action="store_true", help="print JSON only")
+    _training_options(report)
+    report.set_defaults(handler=_cmd_report)
+    show = actions.add_parser("show", help="print an evaluator's manifest (verified)")
+    show.add_argument("directory", nargs="?", default="default")
+    show.set_defaults(handler=_cmd_show)
+
+
+def _training_options(parser) -> None:
+    parser.add_argument("--omega", type=float, default=1.0, help="cost penalty weight (1.0)")
+    parser.add_argument("--recall", type=float, default=0.99, help="coarse target recall")
+    parser.add_argument("--precision", type=float, default=0.95, help="fine target precision")
+    parser.add_argument("--costs", default=None, help="group costs JSON (gmd bench metrics)")
+    parser.add_argument("--seed", type=int, default=0)
+
+
+def _cmd_reference(args) -> int:
+    from gmd.services.expert import build_reference
+    from gmd.workers.corpus import demo_corpus, discover_corpus
+    from gmd.workers.pipeline import PROVISIONAL, JobParams
+    from gmd.workers.sampling import SamplingParams
+
+    if args.demo == bool(args.corpus):
+        raise ValueError("give a CORPUS path or --demo (one of them)")
+    if args.pool < 10:
+        raise ValueError("--pool must be at least 10")
+    entries = demo_corpus() if args.demo else discover_corpus(args.corpus)
+    entries = entries[: args.limit] if args.limit else entries
+    params = JobParams(
+        sampling=SamplingParams(grid_step=args.grid_step, n_angles=args.angles),
+        seed=args.seed,
+        evaluator=PROVISIONAL,
+    )
+
+    def show(result) -> None:
+        state = result["status"] if result["status"] != "ok" else "ok"
+        print(f"{result['object_id']}: {state} {result.get('error') or ''}", file=sys.stderr)
+
+    summary = build_reference(
+        entries, args.out, params, args.pool, args.workers, args.address, args.cache_dir, show
+    )
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def _cmd_import(args) -> int:
+    from gmd.evaluator.expert import read_expert_set, write_expert_set
+
+    table = read_expert_set(args.file)
+    write_expert_set(table, args.out)
+    labels = table.column("label").to_numpy()
+    print(
+        json.dumps(
+            {
+                "expert_set": str(Path(args.out).resolve()),
+                "rows": table.num_rows,
+                "positives": int(labels.sum()),
+                "objects": len(set(table.column("object_id").to_pylist())),
+                "with_metrics": int(table.column("sim_success").null_count < table.num_rows),
+            },
+            indent=2,
+        )
+    )
+    return 0
+
+
+def _training(args) -> dict:
+    from gmd.evaluator.costs import load_group_costs
+
+    return {
+        "group_costs": load_group_costs(args.costs),
+        "omega": args.omega,
+        "target_recall": args.recall,
+        "target_precision": args.precision,
+    }
+
+
+def _cmd_train(args) -> int:
+    from gmd.evaluator.expert import read_expert_set
+    from gmd.evaluator.training import train_evaluator
+
+    table = read_expert_set(args.expert_set)
+    if table.column("sim_success").null_count == table.num_rows:
+        raise ValueError(
+            f"{args.expert_set} has no metrics; build it with `gmd expert-set reference` or "
+            "compute them first"
+        )
+    evaluator = train_evaluator(table, seed=args.seed, **_training(args))
+    out = evaluator.save(args.out)
+    print(json.dumps({"evaluator": str(out.resolve()), **evaluator.report}, indent=2))
+    return 0
+
+
+def _cmd_report(args) -> int:
+    from gmd.evaluator.expert import default_reference_path, read_expert_set
+    from gmd.evaluator.training import compare_evaluators
+
+    table = read_expert_set(args.expert_set or default_reference_path())
+    report = compare_evaluators(
+        table, test_fraction=args.test_fraction, seed=args.seed, **_training(args)
+    )
+    if not args.json:
+        paper = report["paper_accuracy_percent"]
+        print(f"held-out objects: {', '.join(report['test_objects'])}", file=sys.stderr)
+        print(f"{'evaluator':18s} {'accuracy':>9s} {'precision':>10s} {'recall':>8s} {'paper':>7s}")
+        for name, row in report["evaluators"].items():
+            print(
+                f"{name:18s} {100 * row['accuracy']:8.1f}% {100 * row['precision']:9.1f}% "
+                f"{100 * row['recall']:7.1f}% {paper[name]:6.1f}%"
+            )
+    print(json.dumps(report, indent=2) if args.json else "", end="\n" if args.json else "")
+    return 0
+
+
+def _cmd_show(args) -> int:
+    from gmd.evaluator.model import Evaluator
+    from gmd.workers.pipeline import evaluator_path
+
+    path = evaluator_path(args.directory)
+    evaluator = Evaluator.load(path)
+    manifest = json.loads((path / "manifest.json").read_text())
+    print(
+        json.dumps(
+            {
+                "path": str(path.resolve()),
+                "verified": True,
+                **manifest,
+                "evaluator_id": evaluator.evaluator_id,
+            },
+            indent=2,
+        )
+    )
+    return 0

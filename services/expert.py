@@ -1,0 +1,102 @@
+"""``gmd expert-set``: build the automatic reference set on Ray, import expert labels."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gmd.evaluator.expert import (
+    NEGATIVE_RULE,
+    POSITIVE_RULE,
+    expert_table,
+    write_expert_set,
+)
+from gmd.services.coordinator import LOST_WORKER_RETRIES, init_ray
+from gmd.workers.corpus import CorpusEntry
+from gmd.workers.pipeline import JobParams
+from gmd.workers.reference import reference_object
+
+
+def build_reference(
+    entries: list[CorpusEntry],
+    out: str | os.PathLike,
+    params: JobParams,
+    pool_size: int = 240,
+    workers: int | None = None,
+    address: str | None = None,
+    cache_dir: str | None = None,
+    on_object: Callable[[dict[str, Any]], None] | None = None,
+) -> dict[str, Any]:
+    """Label a stratified pool of every object's grasps by the reference protocol.
+
+    One Ray task per object, at most two per CPU in flight, collected with ``ray.wait``.
+    A failed object is reported and left out; the set is written once, atomically.
+    """
+    import ray
+
+    init_ray(workers, address)
+    task = ray.remote(num_cpus=1, max_retries=LOST_WORKER_RETRIES)(reference_object)
+    params_ref = ray.put(params)
+    cache = cache_dir or os.environ.get("GMD_CACHE_DIR")
+    pending = list(entries)
+    in_flight: dict[Any, CorpusEntry] = {}
+    limit = 2 * max(1, int(ray.cluster_resources().get("CPU", 1)))
+    results = []
+    while pending or in_flight:
+        while pending and len(in_flight) < limit:
+            entry = pending.pop(0)
+            in_flight[task.remote(entry, params_ref, pool_size, cache)] = entry
+        ready, _ = ray.wait(list(in_flight), num_returns=1)
+        for ref in ready:
+            entry = in_flight.pop(ref)
+            try:
+                result = ray.get(ref)
+            except Exception as error:  # the worker died more often than Ray retries
+                result = {"object_id": entry.object_id, "status": "failed", "error": str(error)}
+            results.append(result)
+            if on_object:
+                on_object(result)
+    order = {e.object_id: i for i, e in enumerate(entries)}
+    results.sort(key=lambda r: order[r["object_id"]])
+    good = [r for r in results if r["status"] == "ok" and len(r["columns"]["object_id"])]
+    if not good:
+        raise ValueError("no object gave reference grasps; see the errors above")
+    columns: dict[str, Any] = {}
+    for key in good[0]["columns"]:
+        parts = [r["columns"][key] for r in good]
+        columns[key] = (
+            [v for part in parts for v in part]
+            if isinstance(parts[0], list)
+            else np.concatenate(parts)
+        )
+    metadata = {
+        "kind": "automatic reference (not human labels)",
+        "protocol": {"positive": POSITIVE_RULE, "negative": NEGATIVE_RULE, "pool_size": pool_size},
+        "params": params.to_dict(),
+    }
+    table = expert_table(columns, metadata)
+    write_expert_set(table, out)
+    labels = np.asarray(columns["label"])
+    return {
+        "expert_set": str(Path(out).resolve()),
+        "objects": len(entries),
+        "failed": [
+            {"object_id": r["object_id"], "error": r["error"]}
+            for r in results
+            if r["status"] != "ok"
+        ],
+        "rows": int(len(labels)),
+        "positives": int(labels.sum()),
+        "negatives": int(len(labels) - labels.sum()),
+        "strata": dict(
+            zip(
+                *(a.tolist() for a in np.unique(columns["stratum"], return_counts=True)),
+                strict=True,
+            )
+        ),
+        "seconds_per_object": [round(r.get("seconds", 0.0), 1) for r in results],
+    }

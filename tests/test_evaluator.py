@@ -1,0 +1,194 @@
+"""The two-stage evaluator: training, its directory on disk, and expert-set files."""
+
+import json
+import pickle
+
+import numpy as np
+import pytest
+
+from gmd.evaluator.costs import load_group_costs
+from gmd.evaluator.expert import (
+    ExpertSetError,
+    expert_metrics,
+    expert_table,
+    read_expert_set,
+    reference_labels,
+    write_expert_set,
+)
+from gmd.evaluator.model import Evaluator, EvaluatorError
+from gmd.evaluator.training import compare_evaluators, train_evaluator
+from gmd.schema.metrics import METRIC_NAMES
+
+
+def synthetic_expert_set(n_objects=6, per_object=80, seed=0):
+    """Metric vectors where good grasps are in force closure, succeed and are central."""
+    rng = np.random.default_rng(seed)
+    n = n_objects * per_object
+    metrics = {name: rng.normal(size=n) for name in METRIC_NAMES}
+    closure = rng.random(n) < 0.5
+    success = closure & (rng.random(n) < 0.7)
+    metrics["force_closure"] = closure.astype(float)
+    metrics["sim_success"] = success.astype(float)
+    metrics["epsilon_quality"] = np.where(closure, rng.gamma(2.0, 0.02, n), 0.0)
+    metrics["center_distance"] = rng.random(n)
+    label = success & (metrics["center_distance"] < 0.6)
+    metrics["grasp_width"][~closure] = np.nan  # undefined where there is no contact
+    return expert_table(
+        {
+            "object_id": [f"object-{i // per_object}" for i in range(n)],
+            "x": rng.normal(0, 0.01, n),
+            "y": rng.normal(0, 0.01, n),
+            "z": np.full(n, 0.02),
+            "phi": rng.uniform(-np.pi / 2, np.pi / 2, n),
+            "label": label.astype(np.int8),
+            "annotator": ["test"] * n,
+            "origin": ["import"] * n,
+            **metrics,
+        }
+    )
+
+
+@pytest.fixture(scope="module")
+def trained():
+    table = synthetic_expert_set()
+    return table, train_evaluator(table, load_group_costs(), seed=0)
+
+
+def test_training_reaches_the_recall_target_and_the_fine_stage_is_precise(trained):
+    table, evaluator = trained
+    report = evaluator.report
+    assert report["pruning_recall"] >= 0.99
+    assert report["training_scores"]["coarse"]["recall"] >= 0.95
+    assert report["training_scores"]["fine"]["precision"] >= 0.9
+    decided = evaluator.decide(expert_metrics(table))
+    assert set(decided["stage"]) <= {"coarse", "fine"}
+    # The fine probabilities exist exactly where the coarse stage passed the grasp.
+    assert np.array_equal(np.isfinite(decided["p_xgb"]), decided["stage"] == "fine")
+
+
+def test_save_load_predict_round_trip_is_bit_identical(trained, tmp_path):
+    table, evaluator = trained
+    X = expert_metrics(table)
+    before = evaluator.decide(X)
+    evaluator.save(tmp_path / "ev")
+    loaded = Evaluator.load(tmp_path / "ev")
+    after = loaded.decide(X)
+    for key in ("label", "stage"):
+        assert np.array_equal(before[key], after[key]), key
+    for key in ("p_xgb", "p_svm"):
+        np.testing.assert_array_equal(before[key], after[key])
+    assert loaded.content_hash == evaluator.content_hash
+    assert sorted(p.name for p in (tmp_path / "ev").iterdir()) == [
+        "coarse_tree.npz",
+        "fine_svm.skops",
+        "fine_xgb.json",
+        "manifest.json",
+    ]
+
+
+class _Payload:
+    """Unpickling this object writes a file: the proof that a pickle was loaded."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_a_pickle_in_an_evaluator_directory_is_refused_and_never_run(trained, tmp_path):
+    _, evaluator = trained
+    directory = evaluator.save(tmp_path / "ev")
+    marker = tmp_path / "pickle-ran"
+    (directory / "extra_model.pkl").write_bytes(pickle.dumps(_Payload(marker)))
+    with pytest.raises(EvaluatorError, match="does not list.*extra_model.pkl"):
+        Evaluator.load(directory)
+    assert not marker.exists()
+    # A pickle smuggled in under a listed name fails its hash instead.
+    (directory / "extra_model.pkl").unlink()
+    (directory / "fine_svm.skops").write_bytes(pickle.dumps(_Payload(marker)))
+    with pytest.raises(EvaluatorError, match="does not match its manifest hash"):
+        Evaluator.load(directory)
+    assert not marker.exists()
+
+
+def test_a_tampered_manifest_is_refused(trained, tmp_path):
+    _, evaluator = trained
+    directory = evaluator.save(tmp_path / "ev")
+    manifest = directory / "manifest.json"
+    manifest.write_text(manifest.read_text().replace('"xgb": ', '"xgb": 0.0001 + ', 1))
+    with pytest.raises(EvaluatorError):
+        Evaluator.load(directory)
+    with pytest.raises(EvaluatorError, match="not an evaluator directory"):
+        Evaluator.load(tmp_path)
+
+
+def test_the_comparison_reports_all_four_evaluators():
+    report = compare_evaluators(synthetic_expert_set(seed=1), load_group_costs(), seed=0)
+    rows = report["evaluators"]
+    assert set(rows) == {"coarse", "fine", "epsilon_only", "sim_success_only"}
+    assert not set(report["test_objects"]) & set(report["train_objects"])
+    # Good grasps need more than success here, so the fine model beats success alone.
+    assert rows["fine"]["accuracy"] > rows["sim_success_only"]["accuracy"]
+    assert rows["coarse"]["recall"] >= 0.9
+
+
+def test_expert_sets_import_from_csv_and_refuse_bad_labels(tmp_path):
+    good = tmp_path / "labels.csv"
+    good.write_text(
+        "object_id,x,y,z,phi,label\nmug,0.01,0.0,0.02,0.3,1\nmug,0.0,0.02,0.02,-1.0,0\n"
+    )
+    table = read_expert_set(good)
+    assert table.num_rows == 2 and table.column("annotator").to_pylist() == ["labels"] * 2
+    assert table.column("origin").to_pylist() == ["import", "import"]
+    assert table.column("epsilon_quality").null_count == 2
+    write_expert_set(table, tmp_path / "set.parquet")
+    assert read_expert_set(tmp_path / "set.parquet").equals(table)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("object_id,x,y,z,phi,label\nmug,0.01,0.0,0.02,0.3,2\n")
+    with pytest.raises(ExpertSetError, match="labels must be 0 or 1"):
+        read_expert_set(bad)
+    missing = tmp_path / "missing.csv"
+    missing.write_text("object_id,x,label\nmug,0.0,1\n")
+    with pytest.raises(ExpertSetError, match="lacks the columns y, z, phi"):
+        read_expert_set(missing)
+
+
+def test_the_reference_protocol_is_conservative():
+    metrics = {name: np.full(5, np.nan) for name in METRIC_NAMES}
+    metrics.update(
+        force_closure=np.array([1.0, 1.0, 1.0, 0.0, 1.0]),
+        robust_success_rate=np.array([1.0, 0.6, 0.0, 0.0, 1.0]),
+        shake_success=np.array([1.0, 1.0, 0.0, 0.0, 0.0]),
+        twist_success=np.array([1.0, 1.0, 0.0, 0.0, 0.0]),
+        center_distance=np.array([0.1, 0.1, 0.1, np.nan, 0.1]),
+        sim_success=np.array([1.0, 1.0, 0.0, 0.0, 1.0]),
+    )
+    labels, strata = reference_labels(metrics)
+    # Good only when it survives everything; a grasp that lifts but drops under the
+    # shake is a (hard) negative; robust 0.6 with a passed shake is left out.
+    assert labels.tolist() == [1, -1, 0, 0, 0]
+    assert strata.tolist() == [
+        "positive",
+        "ambiguous",
+        "hard-negative",
+        "easy-negative",
+        "hard-negative",
+    ]
+
+
+def test_train_and_report_commands_on_an_expert_set(tmp_path, capsys):
+    from gmd.services.cli import main
+
+    path = write_expert_set(synthetic_expert_set(seed=2), tmp_path / "set.parquet")
+    assert main(["train-evaluator", str(path), "--out", str(tmp_path / "ev")]) == 0
+    trained = json.loads(capsys.readouterr().out)
+    assert trained["pruning_recall"] >= 0.99
+    assert main(["evaluator", "show", str(tmp_path / "ev")]) == 0
+    assert json.loads(capsys.readouterr().out)["verified"] is True
+    assert main(["evaluator", "report", str(path), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert set(report["evaluators"]) == {"coarse", "fine", "epsilon_only", "sim_success_only"}
+    # A second training into the same directory is refused, not merged.
+    assert main(["train-evaluator", str(path), "--out", str(tmp_path / "ev")]) == 2
+    assert "not empty" in capsys.readouterr().err
