@@ -1,8 +1,9 @@
 """The per-object pipeline and the shard task that runs it for K objects.
 
-load -> normalise -> sample -> contacts -> trials (force-closure candidates only) ->
-provisional label -> balance -> render -> project -> rows. A failing object becomes a
-``failed`` row with its reason; it never fails the shard.
+load -> normalise -> sample -> contacts -> centre -> label (the evaluator's coarse tree
+walks the grasps lazily, fill-in and the fine stage for what it passes) -> balance ->
+render -> project -> rows. A failing object becomes a ``failed`` row with its reason; it
+never fails the shard.
 """
 
 from __future__ import annotations
