@@ -62,10 +62,9 @@ POSITIVE_RULE = (
     "force_closure = 1, robust_success_rate >= 0.8, shake_success = 1, twist_success = 1 "
     "and center_distance <= 0.5 (a central grasp)"
 )
-# Negative: it fails outright, or it holds only when nothing goes wrong.
-NEGATIVE_RULE = (
-    "not positive, and sim_success = 0, or robust_success_rate <= 0.4, or shake_success = 0"
-)
+# Negative: everything else, from outright failures to grasps that hold only when nothing
+# goes wrong; a label for a robot should not bet on luck.
+NEGATIVE_RULE = "every grasp that is not positive"
 
 
 def reference_labels(metrics: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -73,9 +72,9 @@ def reference_labels(metrics: dict[str, np.ndarray]) -> tuple[np.ndarray, np.nda
 
     Returns
     -------
-    labels : (n,) int8, 1 positive, 0 negative, -1 ambiguous (left out of the set)
+    labels : (n,) int8, 1 positive, 0 negative
     strata : (n,) object, "positive", "hard-negative" (in force closure or successful in
-        the nominal trial, yet fragile), "easy-negative" (neither) or "ambiguous"
+        the nominal trial, yet not robust, shake-proof and central) or "easy-negative"
     """
     m = {k: np.asarray(v, np.float64) for k, v in metrics.items()}
     with np.errstate(invalid="ignore"):
@@ -86,15 +85,10 @@ def reference_labels(metrics: dict[str, np.ndarray]) -> tuple[np.ndarray, np.nda
             & (m["twist_success"] == 1)
             & (m["center_distance"] <= 0.5)
         )
-        negative = ~positive & (
-            (m["sim_success"] == 0) | (m["robust_success_rate"] <= 0.4) | (m["shake_success"] == 0)
-        )
         plausible = (m["force_closure"] == 1) | (m["sim_success"] == 1)
-    labels = np.where(positive, 1, np.where(negative, 0, -1)).astype(np.int8)
+    labels = positive.astype(np.int8)
     strata = np.where(
-        positive,
-        "positive",
-        np.where(negative, np.where(plausible, "hard-negative", "easy-negative"), "ambiguous"),
+        positive, "positive", np.where(plausible, "hard-negative", "easy-negative")
     ).astype(object)
     return labels, strata
 

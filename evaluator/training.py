@@ -69,10 +69,11 @@ def train_evaluator(
     tree = new_tree(group_costs, omega, max_depth=max_depth, min_samples_leaf=min_samples_leaf)
     tree.fit(X[~held], y[~held])
     tree.prune_for_recall(X[prune_rows], y[prune_rows], target_recall)
-    # The fine stage only ever sees what the coarse stage passes: learn on that.
+    # The fine model learns from every expert grasp, not only those the coarse stage
+    # passes: exhaustive runs and `gmd bench lazy` judge it on every candidate, and a model
+    # that never saw the easy negatives accepts some of them.
     passed = tree.predict(X) == 1
-    fine_rows = passed if np.bincount(y[passed], minlength=2).min() >= 10 else slice(None)
-    fine = FineModel.fit(X[fine_rows], y[fine_rows], target_precision, seed)
+    fine = FineModel.fit(X, y, target_precision, seed)
     nodes = tree.tree_
     reachable = _reachable(nodes)
     used = sorted({tree.feature_groups_[f] for f in nodes["feature"][reachable] if f != LEAF})
@@ -90,7 +91,7 @@ def train_evaluator(
         "groups_in_tree": used,
         "coarse_pass_rate": float(passed.mean()),
         "target_precision": target_precision,
-        "fine_training_rows": int(np.count_nonzero(passed) if fine_rows is passed else len(y)),
+        "fine_training_rows": int(len(y)),
         "training_scores": {
             "coarse": _scores(y, passed),
             "fine": _scores(y, passed & fine.accept(*_probabilities_or_zero(fine, X, passed))),

@@ -165,12 +165,12 @@ def test_the_reference_protocol_is_conservative():
         sim_success=np.array([1.0, 1.0, 0.0, 0.0, 1.0]),
     )
     labels, strata = reference_labels(metrics)
-    # Good only when it survives everything; a grasp that lifts but drops under the
-    # shake is a (hard) negative; robust 0.6 with a passed shake is left out.
-    assert labels.tolist() == [1, -1, 0, 0, 0]
+    # Good only when it survives everything: one that lifts but is not robust, or drops the
+    # object under the shake, is a (hard) negative.
+    assert labels.tolist() == [1, 0, 0, 0, 0]
     assert strata.tolist() == [
         "positive",
-        "ambiguous",
+        "hard-negative",
         "hard-negative",
         "easy-negative",
         "hard-negative",

@@ -51,8 +51,7 @@ def reference_object(
     Returns
     -------
     result : dict with ``object_id``, ``status`` ("ok"/"failed"), ``error``, ``seconds``,
-        ``pool`` (grasps fully computed) and ``columns`` (expert-set columns of the
-        labelled, non-ambiguous grasps)
+        ``pool`` (grasps fully computed) and ``columns`` (expert-set columns of the pool)
     """
     started = time.perf_counter()
     row: dict[str, Any] = {"object_id": entry.object_id}
@@ -65,10 +64,8 @@ def reference_object(
         pool = reference_pool(values["force_closure"], values["contact_found"], pool_size, rng)
         store.compute_all(GROUP_SPECS, pool)
         labels, strata = reference_labels({k: values[k][pool] for k in METRIC_NAMES})
-        keep = labels >= 0
-        chosen = pool[keep]
-        centers = found.candidates.centers[chosen]
-        n = len(chosen)
+        centers = found.candidates.centers[pool]
+        n = len(pool)
         result["pool"] = len(pool)
         result["columns"] = {
             "object_id": [entry.object_id] * n,
@@ -76,12 +73,12 @@ def reference_object(
             "x": centers[:, 0],
             "y": centers[:, 1],
             "z": centers[:, 2],
-            "phi": wrap_angle(found.candidates.phis[chosen]),
-            "label": labels[keep],
+            "phi": wrap_angle(found.candidates.phis[pool]),
+            "label": labels,
             "annotator": [REFERENCE_ANNOTATOR] * n,
             "origin": ["reference-auto"] * n,
-            "stratum": list(strata[keep]),
-            **{name: values[name][chosen] for name in METRIC_NAMES},
+            "stratum": list(strata),
+            **{name: values[name][pool] for name in METRIC_NAMES},
         }
     except MeshRejected as error:
         result.update(status="failed", error=str(error))
