@@ -8,11 +8,14 @@ STAMP := $(VENV)/.installed
 # Mesa's EGL and software OpenGL (llvmpipe): pyrender renders offscreen with these.
 EGL_PACKAGES := libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libopengl0 libgbm1
 DEMO_OUT ?= demo-dataset
+# A 1 cm grid and 10 angles keep the demo to minutes on two cores; the paper's density is
+# `gmd run --demo` (5 mm, 20 angles), about 8x the candidates.
+DEMO_FLAGS ?= --grid-step 0.01 --angles 10
 
 .PHONY: demo test lint format system-deps clean
 
 demo: system-deps $(STAMP)
-	$(BIN)/gmd run --demo --out $(DEMO_OUT)
+	$(BIN)/gmd run --demo $(DEMO_FLAGS) --out $(DEMO_OUT)
 
 test: system-deps $(STAMP)
 	$(BIN)/ruff check .

@@ -38,7 +38,7 @@ def _scores(y: np.ndarray, predicted: np.ndarray) -> dict[str, float]:
 def train_evaluator(
     table: pa.Table,
     group_costs: dict[str, float],
-    omega: float = 1.0,
+    omega: float = 0.5,
     target_recall: float = 0.99,
     target_precision: float = 0.95,
     max_depth: int = 8,

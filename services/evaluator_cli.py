@@ -58,7 +58,7 @@ def register(commands) -> None:
 
 
 def _training_options(parser) -> None:
-    parser.add_argument("--omega", type=float, default=1.0, help="cost penalty weight (1.0)")
+    parser.add_argument("--omega", type=float, default=0.5, help="cost penalty weight (0.5)")
     parser.add_argument("--recall", type=float, default=0.99, help="coarse target recall")
     parser.add_argument("--precision", type=float, default=0.95, help="fine target precision")
     parser.add_argument("--costs", default=None, help="group costs JSON (gmd bench metrics)")
