@@ -1,0 +1,344 @@
+"""The job store: jobs, shards, objects and progress events, the durable queue between the
+API and the coordinator.
+
+SQLAlchemy over SQLite in WAL mode by default (one file, readers never block the writer),
+PostgreSQL by URL. The schema is versioned with Alembic (``services/migrations``); every
+process runs ``migrate()`` on start, which is a no-op when the database is current.
+"""
+
+from __future__ import annotations
+
+import datetime
+import uuid
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    DateTime,
+    Float,
+    ForeignKey,
+    Integer,
+    String,
+    Text,
+    create_engine,
+    event,
+    select,
+    update,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
+
+JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled")
+FINISHED = ("succeeded", "failed", "cancelled")
+SHARD_STATES = ("pending", "running", "committed", "failed")
+
+
+def _now() -> datetime.datetime:
+    return datetime.datetime.now(datetime.UTC)
+
+
+class Base(DeclarativeBase):
+    pass
+
+
+class Job(Base):
+    __tablename__ = "jobs"
+
+    id: Mapped[str] = mapped_column(String(36), primary_key=True)
+    state: Mapped[str] = mapped_column(String(16), index=True)
+    corpus: Mapped[str] = mapped_column(Text)
+    dataset: Mapped[str] = mapped_column(Text)
+    params: Mapped[dict] = mapped_column(JSON)
+    evaluator: Mapped[dict | None] = mapped_column(JSON, nullable=True)
+    objects_total: Mapped[int] = mapped_column(Integer, default=0)
+    objects_done: Mapped[int] = mapped_column(Integer, default=0)
+    objects_failed: Mapped[int] = mapped_column(Integer, default=0)
+    grasps: Mapped[int] = mapped_column(Integer, default=0)
+    positives: Mapped[int] = mapped_column(Integer, default=0)
+    cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
+    coordinator: Mapped[str | None] = mapped_column(String(128), nullable=True)
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    created: Mapped[datetime.datetime] = mapped_column(DateTime(timezone=True))
+    started: Mapped[datetime.datetime | None] = mapped_column(DateTime(timezone=True))
+    finished: Mapped[datetime.datetime | None] = mapped_column(DateTime(timezone=True))
+
+
+class Shard(Base):
+    __tablename__ = "shards"
+
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"), primary_key=True)
+    shard_id: Mapped[str] = mapped_column(String(32), primary_key=True)
+    state: Mapped[str] = mapped_column(String(16))
+    objects: Mapped[list] = mapped_column(JSON)
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    worker: Mapped[str | None] = mapped_column(String(128), nullable=True)
+    started: Mapped[datetime.datetime | None] = mapped_column(DateTime(timezone=True))
+    finished: Mapped[datetime.datetime | None] = mapped_column(DateTime(timezone=True))
+    seconds: Mapped[float | None] = mapped_column(Float, nullable=True)
+    counts: Mapped[dict | None] = mapped_column(JSON, nullable=True)
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+
+
+class ObjectRow(Base):
+    __tablename__ = "objects"
+
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"), primary_key=True)
+    object_id: Mapped[str] = mapped_column(Text, primary_key=True)
+    shard_id: Mapped[str] = mapped_column(String(32))
+    status: Mapped[str] = mapped_column(String(16))
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    seconds: Mapped[float | None] = mapped_column(Float, nullable=True)
+
+
+class Event(Base):
+    __tablename__ = "events"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"), index=True)
+    kind: Mapped[str] = mapped_column(String(32))
+    data: Mapped[dict] = mapped_column(JSON)
+    created: Mapped[datetime.datetime] = mapped_column(DateTime(timezone=True))
+
+
+def sqlite_url(path: str | Path) -> str:
+    return f"sqlite:///{Path(path).resolve()}"
+
+
+class JobStore:
+    """Durable state of every job; safe to share between processes through the database.
+
+    Parameters
+    ----------
+    url : str, SQLAlchemy URL (``sqlite:///path/jobs.db`` or ``postgresql+psycopg://...``)
+    """
+
+    def __init__(self, url: str):
+        self.url = url
+        self.engine = create_engine(url)
+        if self.engine.dialect.name == "sqlite":
+            event.listen(self.engine, "connect", _sqlite_pragmas)
+        self._sessions = sessionmaker(self.engine, expire_on_commit=False)
+
+    def migrate(self) -> str:
+        """Bring the schema to the newest revision; returns it."""
+        from alembic import command
+        from alembic.config import Config
+        from alembic.runtime.migration import MigrationContext
+
+        config = Config()
+        config.set_main_option("script_location", str(Path(__file__).with_name("migrations")))
+        config.set_main_option("sqlalchemy.url", self.url)
+        with self.engine.begin() as connection:
+            config.attributes["connection"] = connection
+            command.upgrade(config, "head")
+        with self.engine.connect() as connection:
+            return MigrationContext.configure(connection).get_current_revision()
+
+    def session(self) -> Session:
+        return self._sessions()
+
+    # -- jobs -------------------------------------------------------------------------------
+
+    def create_job(
+        self, corpus: str, dataset: str, params: dict[str, Any], objects_total: int
+    ) -> Job:
+        job = Job(
+            id=str(uuid.uuid4()),
+            state="queued",
+            corpus=corpus,
+            dataset=dataset,
+            params=params,
+            objects_total=objects_total,
+            objects_done=0,
+            objects_failed=0,
+            grasps=0,
+            positives=0,
+            cancel_requested=False,
+            created=_now(),
+        )
+        with self.session() as s, s.begin():
+            s.add(job)
+            s.flush()  # the event refers to the job; there is no relationship to order them
+            s.add(Event(job_id=job.id, kind="queued", data={"state": "queued"}, created=_now()))
+        return job
+
+    def job(self, job_id: str) -> Job | None:
+        with self.session() as s:
+            return s.get(Job, job_id)
+
+    def jobs(self, limit: int = 100, offset: int = 0) -> list[Job]:
+        with self.session() as s:
+            query = select(Job).order_by(Job.created.desc()).limit(limit).offset(offset)
+            return list(s.scalars(query))
+
+    def claim_job(self, coordinator: str) -> Job | None:
+        """Take the oldest queued job for ``coordinator``, atomically; None if there is none."""
+        with self.session() as s, s.begin():
+            queued = s.scalars(
+                select(Job.id).where(Job.state == "queued").order_by(Job.created).limit(1)
+            ).first()
+            if queued is None:
+                return None
+            claimed = s.execute(
+                update(Job)
+                .where(Job.id == queued, Job.state == "queued")
+                .values(state="running", coordinator=coordinator, started=_now())
+            ).rowcount
+            if not claimed:  # another coordinator was faster
+                return None
+            s.add(Event(job_id=queued, kind="state", data={"state": "running"}, created=_now()))
+        return self.job(queued)
+
+    def unfinished_jobs(self) -> list[Job]:
+        """Jobs a restarted coordinator must resume (running, with no live owner)."""
+        with self.session() as s:
+            return list(s.scalars(select(Job).where(Job.state == "running")))
+
+    def request_cancel(self, job_id: str) -> Job | None:
+        with self.session() as s, s.begin():
+            job = s.get(Job, job_id)
+            if job is None:
+                return None
+            if job.state == "queued":
+                job.state, job.finished = "cancelled", _now()
+                s.add(
+                    Event(job_id=job_id, kind="state", data={"state": "cancelled"}, created=_now())
+                )
+            elif job.state == "running":
+                job.cancel_requested = True
+        return self.job(job_id)
+
+    def finish_job(self, job_id: str, state: str, error: str | None = None) -> None:
+        if state not in FINISHED:
+            raise ValueError(f"a job finishes as one of {FINISHED}, not {state!r}")
+        with self.session() as s, s.begin():
+            job = s.get(Job, job_id)
+            job.state, job.finished, job.error = state, _now(), error
+            s.add(
+                Event(
+                    job_id=job_id,
+                    kind="state",
+                    data={"state": state, "error": error},
+                    created=_now(),
+                )
+            )
+
+    # -- shards and objects -----------------------------------------------------------------
+
+    def plan_shards(self, job_id: str, plan: list[tuple[str, list[str]]]) -> None:
+        """Record the job's shards as pending; shards already recorded are left as they are."""
+        with self.session() as s, s.begin():
+            known = set(s.scalars(select(Shard.shard_id).where(Shard.job_id == job_id)))
+            for shard_id, objects in plan:
+                if shard_id not in known:
+                    s.add(
+                        Shard(
+                            job_id=job_id,
+                            shard_id=shard_id,
+                            state="pending",
+                            objects=objects,
+                            attempts=0,
+                        )
+                    )
+
+    def shards(self, job_id: str) -> list[Shard]:
+        with self.session() as s:
+            return list(
+                s.scalars(select(Shard).where(Shard.job_id == job_id).order_by(Shard.shard_id))
+            )
+
+    def start_shard(self, job_id: str, shard_id: str, worker: str | None = None) -> None:
+        with self.session() as s, s.begin():
+            shard = s.get(Shard, (job_id, shard_id))
+            shard.state, shard.started, shard.worker = "running", _now(), worker
+            shard.attempts += 1
+
+    def commit_shard(
+        self, job_id: str, shard_id: str, counts: dict[str, int], objects: list[dict[str, Any]]
+    ) -> bool:
+        """Mark a shard committed and add its counts to the job, exactly once.
+
+        Returns False (and changes nothing) when the shard was already committed.
+        """
+        with self.session() as s, s.begin():
+            shard = s.get(Shard, (job_id, shard_id))
+            if shard.state == "committed":
+                return False
+            shard.state, shard.finished, shard.counts, shard.error = (
+                "committed",
+                _now(),
+                counts,
+                None,
+            )
+            if shard.started is not None:
+                started = shard.started
+                if started.tzinfo is None:  # SQLite returns naive datetimes
+                    started = started.replace(tzinfo=datetime.UTC)
+                shard.seconds = (shard.finished - started).total_seconds()
+            job = s.get(Job, job_id)
+            job.objects_done += counts["objects"]
+            job.objects_failed += counts["failed"]
+            job.grasps += counts["grasps"]
+            job.positives += counts["positives"]
+            for row in objects:
+                s.merge(
+                    ObjectRow(
+                        job_id=job_id,
+                        shard_id=shard_id,
+                        object_id=row["object_id"],
+                        status=row["status"],
+                        error=row.get("error"),
+                        seconds=row.get("seconds"),
+                    )
+                )
+            s.add(
+                Event(
+                    job_id=job_id,
+                    kind="shard",
+                    data={"shard_id": shard_id, **counts},
+                    created=_now(),
+                )
+            )
+        return True
+
+    def fail_shard(self, job_id: str, shard_id: str, error: str) -> None:
+        with self.session() as s, s.begin():
+            shard = s.get(Shard, (job_id, shard_id))
+            shard.state, shard.finished, shard.error = "failed", _now(), error
+            s.add(
+                Event(
+                    job_id=job_id,
+                    kind="shard_failed",
+                    data={"shard_id": shard_id, "error": error},
+                    created=_now(),
+                )
+            )
+
+    def failed_objects(self, job_id: str) -> list[ObjectRow]:
+        with self.session() as s:
+            query = select(ObjectRow).where(
+                ObjectRow.job_id == job_id, ObjectRow.status == "failed"
+            )
+            return list(s.scalars(query))
+
+    # -- events -----------------------------------------------------------------------------
+
+    def events(self, job_id: str, after: int = 0, limit: int = 1000) -> list[Event]:
+        """Progress events of a job with ids above ``after`` (for Last-Event-ID resumes)."""
+        with self.session() as s:
+            query = (
+                select(Event)
+                .where(Event.job_id == job_id, Event.id > after)
+                .order_by(Event.id)
+                .limit(limit)
+            )
+            return list(s.scalars(query))
+
+
+def _sqlite_pragmas(connection, _record) -> None:
+    cursor = connection.cursor()
+    cursor.execute("PRAGMA journal_mode=WAL")
+    cursor.execute("PRAGMA foreign_keys=ON")
+    cursor.execute("PRAGMA busy_timeout=10000")
+    cursor.close()

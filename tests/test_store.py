@@ -1,0 +1,99 @@
+"""The job store: migrations, the queue, exactly-once shard commits, resumable events."""
+
+import sqlite3
+import threading
+
+import pytest
+
+from gmd.services.store import JobStore, sqlite_url
+
+
+@pytest.fixture
+def store(tmp_path):
+    store = JobStore(sqlite_url(tmp_path / "jobs.db"))
+    store.migrate()
+    return store
+
+
+def test_migrations_create_a_versioned_schema_in_wal_mode(tmp_path):
+    path = tmp_path / "jobs.db"
+    store = JobStore(sqlite_url(path))
+    assert store.migrate() == "0001"
+    assert store.migrate() == "0001"  # a current database is left alone
+    with sqlite3.connect(path) as db:
+        tables = {row[0] for row in db.execute("select name from sqlite_master where type='table'")}
+        assert {"jobs", "shards", "objects", "events", "alembic_version"} <= tables
+        assert db.execute("pragma journal_mode").fetchone()[0] == "wal"
+
+
+def test_a_job_is_claimed_by_one_coordinator_only(store):
+    job = store.create_job("/corpus", "/data/out", {"seed": 0}, objects_total=3)
+    claimed = []
+
+    def claim(name):
+        got = JobStore(store.url).claim_job(name)
+        if got is not None:
+            claimed.append(got.coordinator)
+
+    threads = [threading.Thread(target=claim, args=(f"c{i}",)) for i in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert len(claimed) == 1
+    assert store.job(job.id).state == "running"
+    assert store.claim_job("late") is None
+
+
+def test_a_shard_commits_once_and_the_job_counts_it_once(store):
+    job = store.create_job("/corpus", "/data/out", {}, objects_total=3)
+    store.claim_job("c")
+    plan = [("shard-00000", ["a", "b"]), ("shard-00001", ["c"])]
+    store.plan_shards(job.id, plan)
+    store.plan_shards(job.id, plan)  # a restarted coordinator plans again: no duplicates
+    assert [s.shard_id for s in store.shards(job.id)] == ["shard-00000", "shard-00001"]
+    store.start_shard(job.id, "shard-00000", worker="node-1")
+    counts = {"objects": 2, "failed": 1, "grasps": 40, "positives": 20}
+    objects = [
+        {"object_id": "a", "status": "ok", "seconds": 1.0},
+        {"object_id": "b", "status": "failed", "error": "empty mesh"},
+    ]
+    assert store.commit_shard(job.id, "shard-00000", counts, objects) is True
+    assert store.commit_shard(job.id, "shard-00000", counts, objects) is False
+    row = store.job(job.id)
+    assert (row.objects_done, row.objects_failed, row.grasps, row.positives) == (2, 1, 40, 20)
+    shard = store.shards(job.id)[0]
+    assert shard.state == "committed" and shard.attempts == 1 and shard.worker == "node-1"
+    assert shard.seconds is not None and shard.seconds >= 0
+    assert [(o.object_id, o.error) for o in store.failed_objects(job.id)] == [("b", "empty mesh")]
+    store.fail_shard(job.id, "shard-00001", "disk full")
+    assert store.shards(job.id)[1].error == "disk full"
+
+
+def test_events_resume_after_the_last_id_seen(store):
+    job = store.create_job("/corpus", "/data/out", {}, objects_total=1)
+    store.claim_job("c")
+    store.plan_shards(job.id, [("shard-00000", ["a"])])
+    store.start_shard(job.id, "shard-00000")
+    store.commit_shard(
+        job.id, "shard-00000", {"objects": 1, "failed": 0, "grasps": 2, "positives": 1}, []
+    )
+    store.finish_job(job.id, "succeeded")
+    events = store.events(job.id)
+    assert [e.kind for e in events] == ["queued", "state", "shard", "state"]
+    assert [e.id for e in events] == sorted(e.id for e in events)
+    later = store.events(job.id, after=events[1].id)
+    assert [e.kind for e in later] == ["shard", "state"]
+    with pytest.raises(ValueError, match="finishes as one of"):
+        store.finish_job(job.id, "running")
+
+
+def test_state_survives_a_new_process_and_cancel_is_recorded(store):
+    queued = store.create_job("/corpus", "/data/a", {}, objects_total=1)
+    running = store.create_job("/corpus", "/data/b", {}, objects_total=1)
+    assert store.claim_job("c").id == queued.id
+    reopened = JobStore(store.url)
+    assert [j.id for j in reopened.unfinished_jobs()] == [queued.id]
+    assert reopened.request_cancel(running.id).state == "cancelled"  # never started
+    assert reopened.request_cancel(queued.id).cancel_requested is True  # the owner stops it
+    assert reopened.request_cancel("no-such-job") is None
