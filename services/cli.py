@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 DEFAULT_OUT = "gmd-dataset"
+DEFAULT_DB = "sqlite:///gmd-jobs.db"
 
 
 def _run_parser(commands) -> None:
@@ -25,36 +26,93 @@ def _run_parser(commands) -> None:
     )
     run.add_argument("--workers", type=int, default=None, help="local Ray CPUs (default: all)")
     run.add_argument("--address", default=None, help="existing Ray cluster, e.g. ray://head:10001")
-    run.add_argument("--shard-size", type=int, default=4, help="objects per shard (default 4)")
-    run.add_argument("--limit", type=int, default=None, help="only the first N objects")
-    run.add_argument("--grid-step", type=float, default=0.005, help="m between centres (0.005)")
-    run.add_argument("--angles", type=int, default=20, help="angles in [-pi/2, pi/2) (20)")
-    run.add_argument("--views", type=int, default=5, help="depth images per object (5)")
-    run.add_argument("--image-size", type=int, default=600, help="image side in pixels (600)")
-    run.add_argument("--target-size", type=float, default=0.12, help="object size in m (0.12)")
-    run.add_argument("--gripper", default="default", help="gripper preset: default, franka")
-    run.add_argument("--seed", type=int, default=0)
+    _add_job_options(run)
     run.add_argument("--cache-dir", default=None, help="preparation cache (~/.cache/gmd)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
-    run.add_argument(
+    run.set_defaults(handler=_cmd_run)
+
+
+def _add_job_options(parser) -> None:
+    """What determines a job's output, shared by ``gmd run`` and ``gmd submit``."""
+    parser.add_argument("--shard-size", type=int, default=4, help="objects per shard (default 4)")
+    parser.add_argument("--limit", type=int, default=None, help="only the first N objects")
+    parser.add_argument("--grid-step", type=float, default=0.005, help="m between centres (0.005)")
+    parser.add_argument("--angles", type=int, default=20, help="angles in [-pi/2, pi/2) (20)")
+    parser.add_argument("--views", type=int, default=5, help="depth images per object (5)")
+    parser.add_argument("--image-size", type=int, default=600, help="image side in pixels (600)")
+    parser.add_argument("--target-size", type=float, default=0.12, help="object size in m (0.12)")
+    parser.add_argument("--gripper", default="default", help="gripper preset: default, franka")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
         "--evaluator",
         default="default",
         help="evaluator directory, 'default' (the shipped one) or 'provisional' (force "
         "closure and simulated success, no evaluator)",
     )
-    run.add_argument(
+    parser.add_argument(
         "--exhaustive",
         action="store_true",
         help="compute all 36 metrics for every candidate and keep every candidate",
     )
-    run.add_argument(
+    parser.add_argument(
         "--metrics",
         default=None,
         metavar="GROUPS",
         help="compute only these groups for every candidate and keep every candidate: "
         "'priori', 'posteriori', 'all' or group names, comma-separated",
     )
-    run.set_defaults(handler=_cmd_run)
+
+
+def _queue_parsers(commands) -> None:
+    submit = commands.add_parser("submit", help="queue a job in the job store for a coordinator")
+    submit.add_argument("corpus", nargs="?", help="directory of meshes/URDFs, or a manifest file")
+    submit.add_argument("--demo", action="store_true", help="the bundled demo corpus")
+    submit.add_argument("--out", required=True, help="dataset directory (shared storage)")
+    submit.add_argument("--db", default=None, help=f"job store URL (default {DEFAULT_DB})")
+    _add_job_options(submit)
+    submit.set_defaults(handler=_cmd_submit)
+    coordinator = commands.add_parser(
+        "coordinator", help="run queued jobs from the job store on Ray (long-running)"
+    )
+    coordinator.add_argument("--db", default=None, help=f"job store URL (default {DEFAULT_DB})")
+    coordinator.add_argument("--workers", type=int, default=None, help="local Ray CPUs")
+    coordinator.add_argument("--address", default=None, help="existing Ray cluster")
+    coordinator.add_argument("--cache-dir", default=None, help="preparation cache")
+    coordinator.add_argument("--poll", type=float, default=1.0, help="seconds between polls")
+    coordinator.add_argument("--once", action="store_true", help="exit when the queue is empty")
+    coordinator.set_defaults(handler=_cmd_coordinator)
+
+
+def _store(url: str | None):
+    from gmd.services.store import JobStore
+
+    store = JobStore(url or os.environ.get("GMD_DATABASE_URL") or DEFAULT_DB)
+    store.migrate()
+    return store
+
+
+def _cmd_submit(args) -> int:
+    from gmd.services.coordinator import submit_job
+
+    if args.demo == bool(args.corpus):
+        raise ValueError("give a CORPUS path or --demo (one of them)")
+    corpus = "demo" if args.demo else str(Path(args.corpus).resolve())
+    job_id = submit_job(_store(args.db), corpus, args.out, _params_from_args(args), args.limit)
+    print(json.dumps({"job_id": job_id, "state": "queued"}))
+    return 0
+
+
+def _cmd_coordinator(args) -> int:
+    import socket
+
+    from gmd.services.coordinator import serve_jobs
+
+    name = f"{socket.gethostname()}:{os.getpid()}"
+    ran = serve_jobs(
+        _store(args.db), name, args.workers, args.address, args.cache_dir, args.poll, args.once
+    )
+    print(json.dumps({"coordinator": name, "jobs_run": ran}))
+    return 0
 
 
 def _preview_parser(commands) -> None:
@@ -262,6 +320,7 @@ def build_parser() -> argparse.ArgumentParser:
     _run_parser(commands)
     _preview_parser(commands)
     _bench_parser(commands)
+    _queue_parsers(commands)
     from gmd.services.evaluator_cli import register
 
     register(commands)

@@ -17,6 +17,7 @@ from typing import Any
 
 from gmd.evaluator.model import Evaluator
 from gmd.schema.writer import commit_shard, create_dataset, read_manifest, remove_stale_temps
+from gmd.services.store import JobStore
 from gmd.workers.corpus import CorpusEntry
 from gmd.workers.pipeline import PROVISIONAL, JobParams, evaluator_path, process_shard
 
@@ -42,6 +43,7 @@ class JobProgress:
     shards_failed: list[dict[str, str]] = field(default_factory=list)
     started: float = field(default_factory=time.monotonic)
     errors: list[dict[str, Any]] = field(default_factory=list)
+    cancelled: bool = False
 
     def add(self, counts: dict[str, int]) -> None:
         """Count a finished shard, from its summary or its manifest entry."""
@@ -104,8 +106,15 @@ def run_job(
     address: str | None = None,
     cache_dir: str | None = None,
     on_progress: Callable[[JobProgress], None] | None = None,
+    store: JobStore | None = None,
+    job_id: str | None = None,
 ) -> JobProgress:
-    """Annotate ``entries`` into the dataset at ``out`` and return the final progress."""
+    """Annotate ``entries`` into the dataset at ``out`` and return the final progress.
+
+    With a ``store`` the job's shards, objects and events are recorded there as well, and a
+    cancel requested through the store stops the job (in-flight tasks are cancelled; what
+    was committed stays).
+    """
     import ray
 
     out = Path(out).resolve()
@@ -125,6 +134,13 @@ def run_job(
         if shard_id in committed:
             progress.shards_skipped += 1
             progress.add(committed[shard_id])
+    if store is not None:
+        store.plan_shards(job_id, [(sid, [e.object_id for e in members]) for sid, members in plan])
+        for shard_id, _ in plan:
+            if shard_id in committed:
+                # Committed to the dataset before a crash could record it: the manifest is
+                # the truth, and the store's commit is idempotent.
+                store.commit_shard(job_id, shard_id, committed[shard_id], [])
     if on_progress:
         on_progress(progress)
 
@@ -138,10 +154,17 @@ def run_job(
     in_flight: dict[Any, tuple[str, list[CorpusEntry], int]] = {}
     cache = cache_dir or os.environ.get("GMD_CACHE_DIR")
     while pending_plan or in_flight:
+        if store is not None and store.job(job_id).cancel_requested:
+            for ref in in_flight:
+                ray.cancel(ref, force=True)
+            progress.cancelled = True
+            break
         while pending_plan and len(in_flight) < max_in_flight:
             shard_id, members = pending_plan.pop(0)
             ref = shard_task.remote(shard_id, members, params_ref, str(out), cache)
             in_flight[ref] = (shard_id, members, 0)
+            if store is not None:
+                store.start_shard(job_id, shard_id)
         ready, _ = ray.wait(list(in_flight), num_returns=1)
         for ref in ready:
             shard_id, members, attempt = in_flight.pop(ref)
@@ -151,13 +174,82 @@ def run_job(
                 if attempt < ERROR_RETRIES:
                     retry = shard_task.remote(shard_id, members, params_ref, str(out), cache)
                     in_flight[retry] = (shard_id, members, attempt + 1)
+                    if store is not None:
+                        store.start_shard(job_id, shard_id)
                 else:
                     progress.shards_failed.append({"shard_id": shard_id, "error": str(error)})
+                    if store is not None:
+                        store.fail_shard(job_id, shard_id, str(error))
                 continue
             if commit_shard(out, shard_id, Path(summary["temp_dir"]), summary["counts"]):
                 progress.shards_committed += 1
+            if store is not None:
+                store.commit_shard(job_id, shard_id, summary["counts"], summary["objects"])
             progress.add(summary["counts"])
             progress.errors.extend(o for o in summary["objects"] if o["status"] == "failed")
             if on_progress:
                 on_progress(progress)
     return progress
+
+
+def submit_job(
+    store: JobStore, corpus: str, dataset: str, params: JobParams, limit: int | None = None
+) -> str:
+    """Queue a job for a coordinator; ``corpus`` is a path or ``"demo"``. Returns its id."""
+    entries = _entries(corpus, limit)
+    payload = {"job": params.to_dict(), "limit": limit}
+    return store.create_job(corpus, str(Path(dataset).resolve()), payload, len(entries)).id
+
+
+def _entries(corpus: str, limit: int | None) -> list[CorpusEntry]:
+    from gmd.workers.corpus import demo_corpus, discover_corpus
+
+    entries = demo_corpus() if corpus == "demo" else discover_corpus(corpus)
+    return entries[:limit] if limit is not None else entries
+
+
+def serve_jobs(
+    store: JobStore,
+    coordinator_id: str,
+    workers: int | None = None,
+    address: str | None = None,
+    cache_dir: str | None = None,
+    poll_seconds: float = 1.0,
+    once: bool = False,
+) -> int:
+    """The long-running coordinator: resume unfinished jobs, then take queued ones in turn.
+
+    With ``once`` it returns when the queue is empty. Returns the number of jobs it ran.
+    """
+    ran = 0
+    for job in store.unfinished_jobs():
+        _run_stored(store, job, workers, address, cache_dir)
+        ran += 1
+    while True:
+        job = store.claim_job(coordinator_id)
+        if job is None:
+            if once:
+                return ran
+            time.sleep(poll_seconds)
+            continue
+        _run_stored(store, job, workers, address, cache_dir)
+        ran += 1
+
+
+def _run_stored(store: JobStore, job, workers, address, cache_dir) -> None:
+    try:
+        params = JobParams.from_dict(job.params["job"])
+        entries = _entries(job.corpus, job.params.get("limit"))
+        progress = run_job(
+            entries, job.dataset, params, workers, address, cache_dir, store=store, job_id=job.id
+        )
+    except Exception as error:  # a bad corpus or parameters fail the job, not the coordinator
+        store.finish_job(job.id, "failed", f"{type(error).__name__}: {error}")
+        return
+    if progress.cancelled:
+        store.finish_job(job.id, "cancelled")
+    elif progress.shards_failed:
+        failed = ", ".join(s["shard_id"] for s in progress.shards_failed)
+        store.finish_job(job.id, "failed", f"shards failed after retries: {failed}")
+    else:
+        store.finish_job(job.id, "succeeded")

@@ -97,3 +97,68 @@ def test_state_survives_a_new_process_and_cancel_is_recorded(store):
     assert reopened.request_cancel(running.id).state == "cancelled"  # never started
     assert reopened.request_cancel(queued.id).cancel_requested is True  # the owner stops it
     assert reopened.request_cancel("no-such-job") is None
+
+
+def test_the_coordinator_runs_queued_jobs_and_records_every_shard(ray_session, store, tmp_path):
+    from gmd.schema import open_dataset
+    from gmd.services.coordinator import serve_jobs, submit_job
+    from gmd.workers.pipeline import JobParams
+    from gmd.workers.rendering import CameraParams
+    from gmd.workers.sampling import SamplingParams
+
+    params = JobParams(
+        sampling=SamplingParams(grid_step=0.03, n_angles=4),
+        camera=CameraParams(n_views=1, width=64, height=64),
+        shard_size=1,
+        evaluator="provisional",
+    )
+    good = submit_job(store, "demo", str(tmp_path / "good"), params, limit=2)
+    bad = submit_job(store, "demo", str(tmp_path / "bad"), params, limit=1)
+    # A corrupt parameter set fails its job, not the coordinator.
+    with store.session() as s, s.begin():
+        from gmd.services.store import Job
+
+        s.get(Job, bad).params = {"job": {"seed": "not a number", "shard_size": 0}}
+    assert serve_jobs(store, "test-coordinator", once=True) == 2
+    job = store.job(good)
+    assert job.state == "succeeded" and job.objects_done == 2
+    shards = store.shards(good)
+    assert [s.state for s in shards] == ["committed", "committed"]
+    dataset = open_dataset(job.dataset)
+    assert job.grasps == dataset.grasps().num_rows
+    assert store.job(bad).state == "failed" and "shard size" in store.job(bad).error
+    kinds = [e.kind for e in store.events(good)]
+    assert kinds[0] == "queued" and kinds.count("shard") == 2 and kinds[-1] == "state"
+
+
+def test_submit_and_coordinator_commands(ray_session, tmp_path, capsys):
+    import json
+
+    from gmd.services.cli import main
+
+    url = sqlite_url(tmp_path / "cli.db")
+    quick = ["--grid-step", "0.03", "--angles", "4", "--views", "1", "--image-size", "64"]
+    out = str(tmp_path / "data")
+    assert (
+        main(
+            [
+                "submit",
+                "--demo",
+                "--limit",
+                "1",
+                "--db",
+                url,
+                "--out",
+                out,
+                "--evaluator",
+                "provisional",
+                *quick,
+            ]
+        )
+        == 0
+    )
+    job_id = json.loads(capsys.readouterr().out)["job_id"]
+    assert main(["coordinator", "--db", url, "--once"]) == 0
+    assert json.loads(capsys.readouterr().out)["jobs_run"] == 1
+    assert JobStore(url).job(job_id).state == "succeeded"
+    assert main(["submit", "--db", url, "--out", out]) == 2  # neither corpus nor --demo
