@@ -83,6 +83,27 @@ def _queue_parsers(commands) -> None:
     coordinator.set_defaults(handler=_cmd_coordinator)
 
 
+def _serve_parser(commands) -> None:
+    serve = commands.add_parser(
+        "serve", help="the REST API (settings from GMD_* variables or GMD_CONFIG)"
+    )
+    serve.add_argument("--host", default="127.0.0.1", help="address to bind (127.0.0.1)")
+    serve.add_argument("--port", type=int, default=8000)
+    serve.add_argument("--config", default=None, help="YAML settings file")
+    serve.set_defaults(handler=_cmd_serve)
+
+
+def _cmd_serve(args) -> int:
+    import uvicorn
+
+    from gmd.services.api import create_app
+    from gmd.services.settings import load_settings
+
+    settings = load_settings(args.config)  # fails here, with its message, if incomplete
+    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="info")
+    return 0
+
+
 def _store(url: str | None):
     from gmd.services.store import JobStore
 
@@ -321,6 +342,7 @@ def build_parser() -> argparse.ArgumentParser:
     _preview_parser(commands)
     _bench_parser(commands)
     _queue_parsers(commands)
+    _serve_parser(commands)
     from gmd.services.evaluator_cli import register
 
     register(commands)

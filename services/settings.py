@@ -1,0 +1,77 @@
+"""The service's settings: one typed model, from ``GMD_*`` environment variables (nested with
+``__``, e.g. ``GMD_API__TOKEN``) or a YAML file named by ``GMD_CONFIG``.
+
+Ray's own ``RAY_ADDRESS`` is read as the default cluster address, so a service started next
+to a cluster finds it the way every Ray program does.
+"""
+
+from __future__ import annotations
+
+import os
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import BaseModel, Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class ApiSettings(BaseModel):
+    token: str | None = None  # bearer token for mutating calls; required unless dev_mode
+    dev_mode: bool = False  # no token needed: local experiments only
+    max_upload_bytes: int = 512 * 1024 * 1024
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="GMD_", env_nested_delimiter="__")
+
+    database_url: str = "sqlite:///gmd-jobs.db"
+    data_root: Path = Path("gmd-data")  # datasets and uploads live below it
+    ray_address: str | None = Field(default_factory=lambda: os.environ.get("RAY_ADDRESS"))
+    api: ApiSettings = ApiSettings()
+
+    @classmethod
+    def settings_customise_sources(
+        cls, settings_cls, init_settings, env_settings, dotenv_settings, file_secret_settings
+    ):
+        # The environment overrides the YAML file, which arrives as init arguments.
+        return env_settings, init_settings, file_secret_settings
+
+    @model_validator(mode="after")
+    def _token_or_dev_mode(self) -> Settings:
+        if not self.api.dev_mode and not self.api.token:
+            raise ValueError(
+                "set GMD_API__TOKEN (the bearer token for mutating calls), or GMD_API__DEV_MODE=1 "
+                "for a local server without one"
+            )
+        return self
+
+
+def load_settings(path: str | Path | None = None) -> Settings:
+    """Settings from the environment, over the YAML file ``path`` (or ``$GMD_CONFIG``)."""
+    path = path or os.environ.get("GMD_CONFIG")
+    values = {}
+    if path:
+        import yaml
+
+        with open(path) as handle:
+            values = yaml.safe_load(handle) or {}
+        if not isinstance(values, dict):
+            raise ValueError(f"{path} must hold a mapping of settings")
+    from pydantic import ValidationError
+
+    try:
+        return Settings(**values)
+    except ValidationError as error:
+        problems = "; ".join(
+            "{}: {}".format(
+                ".".join(map(str, e["loc"])) or "settings", e["msg"].removeprefix("Value error, ")
+            )
+            for e in error.errors()
+        )
+        raise ValueError(f"invalid settings: {problems}") from None
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """The process's settings, read once; tests override the FastAPI dependency."""
+    return load_settings()
