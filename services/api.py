@@ -99,6 +99,13 @@ class Message(BaseModel):
     detail: str
 
 
+class CorpusPublic(BaseModel):
+    corpus_id: str
+    corpus: str = Field(description="the value to pass as a job's corpus")
+    files: int
+    bytes: int
+
+
 # -- dependencies -----------------------------------------------------------------------------
 
 bearer = HTTPBearer(auto_error=False)
@@ -174,6 +181,48 @@ def _job_or_404(store: JobStore, job_id: str):
 jobs = APIRouter(prefix="/jobs", tags=["jobs"])
 shards = APIRouter(prefix="/jobs", tags=["shards"])
 evaluator = APIRouter(tags=["evaluator"])
+corpora = APIRouter(prefix="/corpora", tags=["corpora"])
+
+
+@corpora.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    response_model=CorpusPublic,
+    dependencies=[Depends(require_token)],
+    responses={400: {"model": Message}, 401: {"model": Message}, 413: {"model": Message}},
+)
+async def upload_corpus(
+    request: Request, settings: Annotated[Settings, Depends(get_settings)]
+) -> CorpusPublic:
+    """Upload a zip or tar of meshes (the request body); it becomes a corpus for jobs."""
+    import uuid
+
+    from gmd.services.uploads import UploadRejected, unpack
+
+    limit = settings.api.max_upload_bytes
+    declared = request.headers.get("content-length")
+    if declared is not None and declared.isdigit() and int(declared) > limit:
+        raise HTTPException(413, f"uploads are limited to {limit} bytes")
+    root = settings.data_root.resolve()
+    uploads = root / "uploads"
+    await asyncio.to_thread(uploads.mkdir, parents=True, exist_ok=True)
+    temp = uploads / f"{uuid.uuid4().hex}.part"
+    size = 0
+    try:
+        with open(temp, "wb") as out:
+            async for chunk in request.stream():
+                size += len(chunk)
+                if size > limit:  # a body without (or with a false) length stops here
+                    raise HTTPException(413, f"uploads are limited to {limit} bytes")
+                await asyncio.to_thread(out.write, chunk)
+        corpus_id, files, unpacked = await asyncio.to_thread(unpack, temp, root / "corpora", limit)
+    except UploadRejected as error:
+        raise HTTPException(400, str(error)) from error
+    finally:
+        temp.unlink(missing_ok=True)
+    return CorpusPublic(
+        corpus_id=corpus_id, corpus=f"corpora/{corpus_id}", files=files, bytes=unpacked
+    )
 
 
 @jobs.post(
@@ -441,7 +490,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     if settings is not None:
         app.dependency_overrides[get_settings] = lambda: settings
     v1 = APIRouter(prefix="/v1")
-    for router in (jobs, shards, evaluator):
+    for router in (jobs, shards, corpora, evaluator):
         v1.include_router(router)
     app.include_router(v1)
 

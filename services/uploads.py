@@ -1,0 +1,108 @@
+"""Corpus uploads: a zip or tar of meshes, size-limited, unpacked with nothing escaping its
+folder and no links."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import stat
+import tarfile
+import uuid
+import zipfile
+from pathlib import Path, PurePosixPath
+
+# An archive may unpack to at most this many times its own size (archive bombs).
+MAX_EXPANSION = 50
+MAX_MEMBERS = 100_000
+
+
+class UploadRejected(ValueError):
+    """An archive that is refused, with the reason; nothing of it is kept."""
+
+
+def _safe_name(name: str) -> PurePosixPath:
+    """The member's path, refusing absolute paths (POSIX, Windows drive or UNC) and ``..``."""
+    if not name or name.startswith(("/", "\\")) or re.match(r"^[A-Za-z]:", name):
+        raise UploadRejected(f"archive member {name!r} has an absolute path")
+    path = PurePosixPath(name.replace("\\", "/"))
+    if ".." in path.parts:
+        raise UploadRejected(f"archive member {name!r} escapes its folder")
+    return path
+
+
+def unpack(archive: Path, corpora: Path, max_bytes: int) -> tuple[str, int, int]:
+    """Unpack ``archive`` into a new folder under ``corpora``.
+
+    Returns
+    -------
+    corpus_id, files, bytes : the new folder's name, how many files and bytes it holds
+
+    Raises
+    ------
+    UploadRejected : not a zip or tar, a member with an absolute path or ``..``, a link, too
+        many members, or more than ``MAX_EXPANSION`` times the archive's size unpacked
+    """
+    corpus_id = uuid.uuid4().hex
+    target = corpora / corpus_id
+    budget = min(max_bytes * MAX_EXPANSION, archive.stat().st_size * MAX_EXPANSION + 1)
+    target.mkdir(parents=True)
+    try:
+        if zipfile.is_zipfile(archive):
+            files, size = _unzip(archive, target, budget)
+        elif tarfile.is_tarfile(archive):
+            files, size = _untar(archive, target, budget)
+        else:
+            raise UploadRejected("the upload is neither a zip nor a tar archive")
+        if files == 0:
+            raise UploadRejected("the archive holds no files")
+    except BaseException:
+        shutil.rmtree(target, ignore_errors=True)
+        raise
+    return corpus_id, files, size
+
+
+def _unzip(archive: Path, target: Path, budget: int) -> tuple[int, int]:
+    with zipfile.ZipFile(archive) as handle:
+        members = handle.infolist()
+        if len(members) > MAX_MEMBERS:
+            raise UploadRejected(f"the archive has more than {MAX_MEMBERS} members")
+        for member in members:
+            _safe_name(member.filename)
+            if stat.S_ISLNK(member.external_attr >> 16):
+                raise UploadRejected(f"archive member {member.filename!r} is a link")
+        if sum(m.file_size for m in members) > budget:
+            raise UploadRejected("the archive unpacks to too much data")
+        files = size = 0
+        for member in members:
+            if member.is_dir():
+                continue
+            out = target / _safe_name(member.filename)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            with handle.open(member) as source, open(out, "wb") as sink:
+                # Count what is really written: a forged header cannot sneak past the budget.
+                for block in iter(lambda: source.read(1 << 20), b""):
+                    size += len(block)
+                    if size > budget:
+                        raise UploadRejected("the archive unpacks to too much data")
+                    sink.write(block)
+            files += 1
+    return files, size
+
+
+def _untar(archive: Path, target: Path, budget: int) -> tuple[int, int]:
+    with tarfile.open(archive) as handle:
+        members = handle.getmembers()
+        if len(members) > MAX_MEMBERS:
+            raise UploadRejected(f"the archive has more than {MAX_MEMBERS} members")
+        for member in members:
+            _safe_name(member.name)
+            if member.issym() or member.islnk():
+                raise UploadRejected(f"archive member {member.name!r} is a link")
+            if not (member.isfile() or member.isdir()):
+                raise UploadRejected(f"archive member {member.name!r} is not a file")
+        if sum(m.size for m in members if m.isfile()) > budget:
+            raise UploadRejected("the archive unpacks to too much data")
+        # The data filter re-checks paths and strips permissions we do not want.
+        handle.extractall(target, filter="data")
+        files = [m for m in members if m.isfile()]
+    return len(files), sum(m.size for m in files)

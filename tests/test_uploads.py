@@ -1,0 +1,123 @@
+"""Corpus uploads over the API: archives that try to escape, links, bombs and size limits."""
+
+import io
+import stat
+import tarfile
+import zipfile
+
+import pytest
+from fastapi.testclient import TestClient
+
+from gmd.services.api import create_app
+from gmd.services.settings import ApiSettings, Settings
+from gmd.services.store import sqlite_url
+
+from .conftest import box_on_table
+
+AUTH = {"Authorization": "Bearer t"}
+
+
+@pytest.fixture
+def setup(tmp_path):
+    settings = Settings(
+        database_url=sqlite_url(tmp_path / "jobs.db"),
+        data_root=tmp_path / "data",
+        api=ApiSettings(token="t", max_upload_bytes=200_000),
+    )
+    with TestClient(create_app(settings)) as client:
+        yield client, tmp_path
+
+
+def _zip(entries):
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+        for name, data in entries:
+            archive.writestr(name, data)
+    return buffer.getvalue()
+
+
+def _box_stl() -> bytes:
+    buffer = io.BytesIO()
+    box_on_table().export(buffer, file_type="stl")
+    return buffer.getvalue()
+
+
+def _outside(tmp_path):
+    """Every file below tmp_path that is not in the data root or a test artefact."""
+    data = tmp_path / "data"
+    return [
+        p
+        for p in tmp_path.rglob("*")
+        if p.is_file()
+        and data not in p.parents
+        and p.name not in ("jobs.db", "jobs.db-wal", "jobs.db-shm")
+    ]
+
+
+def test_a_zip_of_meshes_becomes_a_corpus_for_a_job(setup):
+    client, tmp_path = setup
+    body = _zip([("meshes/box.stl", _box_stl()), ("meshes/box2.stl", _box_stl())])
+    response = client.post("/v1/corpora", content=body, headers=AUTH)
+    assert response.status_code == 201, response.text
+    corpus = response.json()
+    assert corpus["files"] == 2 and corpus["corpus"].startswith("corpora/")
+    job = client.post(
+        "/v1/jobs", json={"corpus": corpus["corpus"], "evaluator": "provisional"}, headers=AUTH
+    )
+    assert job.status_code == 202 and job.json()["objects_total"] == 2
+    assert not list((tmp_path / "data" / "uploads").iterdir())  # the archive is not kept
+
+
+@pytest.mark.parametrize(
+    "name, reason",
+    [
+        ("../evil.stl", "escapes its folder"),
+        ("/tmp/evil.stl", "absolute path"),
+        ("C:/evil.stl", "absolute path"),
+        ("a/../../evil.stl", "escapes its folder"),
+    ],
+)
+def test_path_escapes_are_refused_and_nothing_is_written(setup, name, reason):
+    client, tmp_path = setup
+    response = client.post("/v1/corpora", content=_zip([(name, b"solid x")]), headers=AUTH)
+    assert response.status_code == 400 and reason in response.json()["detail"]
+    assert _outside(tmp_path) == []
+    assert not list((tmp_path / "data" / "corpora").glob("*"))
+
+
+def test_links_are_refused_in_zips_and_tars(setup):
+    client, tmp_path = setup
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w") as archive:
+        info = zipfile.ZipInfo("link.stl")
+        info.external_attr = (stat.S_IFLNK | 0o777) << 16
+        archive.writestr(info, "/etc/passwd")
+    response = client.post("/v1/corpora", content=buffer.getvalue(), headers=AUTH)
+    assert response.status_code == 400 and "is a link" in response.json()["detail"]
+    buffer = io.BytesIO()
+    with tarfile.open(fileobj=buffer, mode="w") as archive:
+        info = tarfile.TarInfo("link.stl")
+        info.type, info.linkname = tarfile.SYMTYPE, "/etc/passwd"
+        archive.addfile(info)
+    response = client.post("/v1/corpora", content=buffer.getvalue(), headers=AUTH)
+    assert response.status_code == 400 and "is a link" in response.json()["detail"]
+
+
+def test_oversized_uploads_and_bombs_are_refused(setup):
+    client, tmp_path = setup
+    too_big = b"x" * 300_000
+    response = client.post("/v1/corpora", content=too_big, headers=AUTH)
+    assert response.status_code == 413 and "limited to 200000 bytes" in response.json()["detail"]
+
+    def chunks():  # no Content-Length: the limit is enforced while reading
+        for _ in range(30):
+            yield b"x" * 10_000
+
+    response = client.post("/v1/corpora", content=chunks(), headers=AUTH)
+    assert response.status_code == 413
+    bomb = _zip([("zeros.stl", b"\0" * 20_000_000)])  # compresses to ~20 kB
+    response = client.post("/v1/corpora", content=bomb, headers=AUTH)
+    assert response.status_code == 400 and "too much data" in response.json()["detail"]
+    assert not list((tmp_path / "data" / "uploads").iterdir())
+    assert client.post("/v1/corpora", content=b"not an archive", headers=AUTH).status_code == 400
+    assert client.post("/v1/corpora", content=_zip([("a.stl", b"x")])).status_code == 401
