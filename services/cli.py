@@ -104,6 +104,27 @@ def _cmd_serve(args) -> int:
     return 0
 
 
+def _pull_parser(commands) -> None:
+    pull = commands.add_parser("pull", help="download a job's committed shards from the API")
+    pull.add_argument("api_url", help="the API, e.g. http://factory:8000")
+    pull.add_argument("job_id")
+    pull.add_argument("--out", required=True, help="local dataset folder (resumes if present)")
+    pull.set_defaults(handler=_cmd_pull)
+
+
+def _cmd_pull(args) -> int:
+    import httpx
+
+    from gmd.services.pull import PullError, pull
+
+    try:
+        summary = pull(args.api_url, args.job_id, args.out)
+    except (PullError, httpx.HTTPError) as error:
+        raise ValueError(str(error)) from error
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
 def _store(url: str | None):
     from gmd.services.store import JobStore
 
@@ -343,6 +364,7 @@ def build_parser() -> argparse.ArgumentParser:
     _bench_parser(commands)
     _queue_parsers(commands)
     _serve_parser(commands)
+    _pull_parser(commands)
     from gmd.services.evaluator_cli import register
 
     register(commands)

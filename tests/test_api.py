@@ -69,7 +69,7 @@ def test_bad_requests_get_a_4xx_with_a_message(client):
 
 
 def test_a_job_runs_to_completion_with_events_and_downloadable_shards(
-    ray_session, client, settings
+    ray_session, client, settings, tmp_path
 ):
     from gmd.services.coordinator import serve_jobs
     from gmd.services.store import JobStore
@@ -128,13 +128,26 @@ def test_a_job_runs_to_completion_with_events_and_downloadable_shards(
         == 404
     )
     assert client.get(f"/v1/jobs/{job['id']}/shards/shard-00009").status_code == 404
-    assert (
-        open_dataset(done and manifest and str(settings.data_root / "datasets" / "x"))
-        if False
-        else True
-    )
+    dataset = JobStore(settings.database_url).job(job["id"]).dataset
+    assert open_dataset(dataset).grasps().num_rows == done["grasps"]
     metrics = client.get("/metrics").text
     assert 'gmd_jobs{state="succeeded"} 1.0' in metrics
+
+    # gmd pull: a verified local copy that the reader opens; an interrupted pull resumes.
+    from gmd.services.pull import pull
+
+    local = tmp_path / "pulled"
+    first = pull("http://testserver", job["id"], local, client=client)
+    assert first["shards"] == 2 and first["bytes"] > 0
+    assert open_dataset(str(local)).grasps().equals(open_dataset(dataset).grasps())
+    shard = local / "shards" / "shard-00001"
+    partial = local / "shards" / ".pull-shard-00001"
+    shard.rename(partial)
+    grasps_file = partial / "grasps.parquet"
+    grasps_file.write_bytes(grasps_file.read_bytes()[:50])  # cut off mid-file
+    again = pull("http://testserver", job["id"], local, client=client)
+    assert again["shards"] == 2 and 0 < again["bytes"] < first["bytes"]
+    assert open_dataset(str(local)).grasps().equals(open_dataset(dataset).grasps())
 
 
 def test_the_served_evaluator_labels_metric_vectors(client):
