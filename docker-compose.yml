@@ -1,8 +1,9 @@
-# GMD Factory on one machine or a small cluster: a Ray head, N Ray workers and a job
-# runner, all on one shared volume (/data: corpora, datasets, preparation cache).
+# GMD Factory on one machine or a small cluster: a Ray head, N Ray workers, the coordinator
+# and the REST API, all on one shared volume (/data: corpora, datasets, job store, cache).
 #   docker compose build
-#   CORPUS=/data/corpus docker compose up --scale ray-worker=4
-# The coordinator and the REST API join this file when they land (DESIGN.md, Services).
+#   GMD_API__TOKEN=... docker compose up --scale ray-worker=4
+# then POST jobs to http://localhost:8000/v1/jobs. The one-shot runner of the first release:
+#   CORPUS=/data/corpus docker compose --profile oneshot up gmd-run
 
 x-gmd-image: &gmd-image
   image: gmd-factory:${GMD_VERSION:-0.1.0}
@@ -22,7 +23,8 @@ services:
       ray start --head --port=6379 --num-cpus=0 --dashboard-host=0.0.0.0
       --disable-usage-stats --block
     ports:
-      - "8265:8265"
+      # Ray's dashboard is unauthenticated: publish it on this host only.
+      - "127.0.0.1:8265:8265"
     healthcheck:
       test: ["CMD", "ray", "status", "--address=127.0.0.1:6379"]
       interval: 10s
@@ -36,11 +38,41 @@ services:
       ray-head:
         condition: service_healthy
 
+  # The Ray driver that runs queued jobs from the store and commits their shards on /data.
+  coordinator:
+    <<: *gmd-image
+    command: gmd coordinator
+    environment:
+      RAY_ADDRESS: ray-head:6379
+      GMD_DATABASE_URL: ${GMD_DATABASE_URL:-sqlite:////data/jobs.db}
+    depends_on:
+      ray-head:
+        condition: service_healthy
+
+  api:
+    <<: *gmd-image
+    command: gmd serve --host 0.0.0.0 --port 8000
+    environment:
+      GMD_DATA_ROOT: /data
+      GMD_DATABASE_URL: ${GMD_DATABASE_URL:-sqlite:////data/jobs.db}
+      GMD_API__TOKEN: ${GMD_API__TOKEN:?set GMD_API__TOKEN, the bearer token of the API}
+    ports:
+      - "8000:8000"
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz')"]
+      interval: 10s
+      timeout: 5s
+      retries: 12
+    depends_on:
+      coordinator:
+        condition: service_started
+
   # Runs one job against the cluster and exits; the driver commits shards on /data.
   gmd-run:
+    profiles: [oneshot]
     <<: *gmd-image
     command: >
-      gmd run ${CORPUS:?set CORPUS to a corpus path under /data}
+      gmd run ${CORPUS:-/data/corpus}
       --address ray-head:6379 --out ${DATASET:-/data/datasets/job}
       --shard-size ${SHARD_SIZE:-8} --no-progress
     depends_on:

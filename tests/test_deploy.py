@@ -1,6 +1,7 @@
 """Deployment files load, and every one of them names the Ray version the lock pins."""
 
 import re
+import shlex
 from pathlib import Path
 
 import yaml
@@ -35,7 +36,7 @@ def test_raycluster_matches_the_locked_ray_version():
 def test_compose_has_healthchecked_head_and_shared_volume():
     compose = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
     services = compose["services"]
-    assert {"ray-head", "ray-worker", "gmd-run"} <= set(services)
+    assert {"ray-head", "ray-worker", "coordinator", "api", "gmd-run"} <= set(services)
     assert "healthcheck" in services["ray-head"]
     worker_depends = services["ray-worker"]["depends_on"]["ray-head"]["condition"]
     assert worker_depends == "service_healthy"
@@ -46,3 +47,62 @@ def test_compose_has_healthchecked_head_and_shared_volume():
     # The image installs exactly the lock, so its Ray is the locked one.
     dockerfile = (ROOT / "deploy" / "Dockerfile").read_text()
     assert "pip install -r requirements.lock" in dockerfile
+
+
+def _documents(name):
+    return list(yaml.safe_load_all((ROOT / "deploy" / name).read_text()))
+
+
+def _expand(command: str) -> list[str]:
+    """A compose command with ${VAR:-default} and ${VAR:?message} given example values."""
+    text = re.sub(r"\$\{(\w+):-([^}]*)\}", r"\2", command)
+    text = re.sub(r"\$\{(\w+):\?[^}]*\}", "/data/example", text)
+    return shlex.split(text)
+
+
+def test_every_gmd_command_in_compose_and_kubernetes_exists_in_the_cli():
+    from gmd.services.cli import build_parser
+
+    parser = build_parser()
+    compose = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+    commands = [
+        _expand(service["command"])
+        for service in compose["services"].values()
+        if service["command"].lstrip().startswith("gmd")
+    ]
+    for document in _documents("services.yaml"):
+        if document["kind"] == "Deployment":
+            for container in document["spec"]["template"]["spec"]["containers"]:
+                if container.get("command", [""])[0] == "gmd":
+                    commands.append(container["command"])
+    assert {c[1] for c in commands} >= {"run", "coordinator", "serve"}
+    for command in commands:
+        parser.parse_args(command[1:])  # exits (fails the test) on an unknown option
+
+
+def test_compose_and_kubernetes_agree_on_images_ports_and_the_ray_address():
+    pyproject = (ROOT / "pyproject.toml").read_text()
+    version = re.search(r'^version = "([^"]+)"', pyproject, re.M).group(1)
+    compose = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+    assert compose["x-gmd-image"]["image"] == f"gmd-factory:${{GMD_VERSION:-{version}}}"
+    deployments = {
+        d["metadata"]["name"]: d for d in _documents("services.yaml") if d["kind"] == "Deployment"
+    }
+    for name in ("gmd-coordinator", "gmd-api"):
+        (container,) = deployments[name]["spec"]["template"]["spec"]["containers"]
+        assert container["image"] == f"gmd-factory:{version}"
+    api = deployments["gmd-api"]["spec"]["template"]["spec"]["containers"][0]
+    assert api["ports"][0]["containerPort"] == 8000
+    assert "8000:8000" in compose["services"]["api"]["ports"]
+    assert "--port" in api["command"] and "8000" in api["command"]
+    cluster = next(d for d in _documents("raycluster.yaml") if d["kind"] == "RayCluster")
+    env = {
+        e["name"]: e
+        for e in deployments["gmd-coordinator"]["spec"]["template"]["spec"]["containers"][0]["env"]
+    }
+    assert env["RAY_ADDRESS"]["value"] == f"{cluster['metadata']['name']}-head-svc:6379"
+    assert compose["services"]["coordinator"]["environment"]["RAY_ADDRESS"] == "ray-head:6379"
+    # Ray's unauthenticated dashboard is published on the host's loopback only.
+    assert compose["services"]["ray-head"]["ports"] == ["127.0.0.1:8265:8265"]
+    # The API needs its token from the environment; no default secret.
+    assert ":?" in compose["services"]["api"]["environment"]["GMD_API__TOKEN"]
