@@ -87,6 +87,24 @@ class EvaluatePublic(BaseModel):
     p_svm: list[float | None]
 
 
+class Grasp(BaseModel):
+    x: float
+    y: float
+    z: float
+    phi: float
+
+
+class GraspsEvaluate(BaseModel):
+    corpus: str = Field(description="'demo', or a corpus under the data root (e.g. an upload)")
+    object_id: str = Field(description="the object within the corpus, as in objects.parquet")
+    grasps: list[Grasp] = Field(description="grasps in the prepared object's world frame")
+
+
+class GraspsEvaluatePublic(EvaluatePublic):
+    metrics: dict[str, list[float | None]]
+    computed: dict[str, int] = Field(description="candidates each metric group was computed for")
+
+
 class EvaluatorPublic(BaseModel):
     evaluator_id: str
     content_hash: str
@@ -454,6 +472,73 @@ async def evaluate(body: EvaluateRequest, request: Request) -> EvaluatePublic:
     )
 
 
+@evaluator.post(
+    "/evaluate/grasps",
+    response_model=GraspsEvaluatePublic,
+    dependencies=[Depends(require_token)],
+    responses={400: {"model": Message}, 401: {"model": Message}, 404: {"model": Message}},
+)
+async def evaluate_grasps(
+    body: GraspsEvaluate, request: Request, settings: Annotated[Settings, Depends(get_settings)]
+) -> GraspsEvaluatePublic:
+    """Grasps on one object: their metrics computed lazily, then both stages' labels."""
+    if not 1 <= len(body.grasps) <= 10_000:
+        raise HTTPException(400, "send 1 to 10,000 grasps")
+    entry = await asyncio.to_thread(_corpus_entry, body.corpus, body.object_id, settings)
+    # One physics world per process: requests that simulate take turns.
+    async with request.app.state.physics_lock:
+        result = await asyncio.to_thread(_evaluate_grasps, entry, body.grasps)
+    return result
+
+
+def _corpus_entry(corpus: str, object_id: str, settings: Settings):
+    from gmd.workers.corpus import CorpusError, demo_corpus, discover_corpus
+
+    try:
+        if corpus == "demo":
+            entries = demo_corpus()
+        else:
+            root = settings.data_root.resolve()
+            path = (root / corpus).resolve()
+            if not path.is_relative_to(root):
+                raise HTTPException(400, f"corpus {corpus!r} is outside the server's data root")
+            entries = discover_corpus(str(path))
+    except (CorpusError, FileNotFoundError) as error:
+        raise HTTPException(400, str(error)) from error
+    for entry in entries:
+        if entry.object_id == object_id:
+            return entry
+    raise HTTPException(404, f"no object {object_id!r} in corpus {corpus!r}")
+
+
+def _evaluate_grasps(entry, grasps: list[Grasp]) -> GraspsEvaluatePublic:
+    from gmd.workers.meshes import MeshRejected
+    from gmd.workers.pipeline import JobParams, grasps_metrics, label_grasps
+
+    centers = np.array([[g.x, g.y, g.z] for g in grasps], float)
+    phis = np.array([g.phi for g in grasps], float)
+    if not (np.isfinite(centers).all() and np.isfinite(phis).all()):
+        raise HTTPException(400, "grasp poses must be finite")
+    params = JobParams()
+    try:
+        store = grasps_metrics(entry, params, centers, phis)
+    except MeshRejected as error:
+        raise HTTPException(400, f"the object cannot be used: {error}") from error
+    decided = label_grasps(store, params)
+
+    def nullable(values):
+        return [None if np.isnan(v) else float(v) for v in values]
+
+    return GraspsEvaluatePublic(
+        label=decided["label"].astype(int).tolist(),
+        stage=[str(s) for s in decided["stage"]],
+        p_xgb=nullable(decided["p_xgb"]),
+        p_svm=nullable(decided["p_svm"]),
+        metrics={name: nullable(values) for name, values in store.values.items()},
+        computed=dict(store.computed),
+    )
+
+
 def _metric_names():
     from gmd.schema.metrics import METRIC_NAMES
 
@@ -474,6 +559,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         from gmd.evaluator.model import Evaluator, default_evaluator_path
 
         app.state.store = store
+        app.state.physics_lock = asyncio.Lock()
         app.state.evaluator = await asyncio.to_thread(Evaluator.load, default_evaluator_path())
         yield
         store.engine.dispose()

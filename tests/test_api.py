@@ -199,3 +199,34 @@ def test_serve_refuses_to_start_without_a_token(monkeypatch, capsys):
     monkeypatch.delenv("GMD_API__DEV_MODE", raising=False)
     assert main(["serve"]) == 2
     assert "set GMD_API__TOKEN" in capsys.readouterr().err
+
+
+def test_grasps_on_an_object_are_evaluated_lazily(client):
+    from gmd.workers.corpus import demo_corpus
+    from gmd.workers.gripper import GripperSpec
+    from gmd.workers.meshes import load_mesh
+    from gmd.workers.preparation import prepare_object
+
+    entry = demo_corpus()[9]
+    prepared = prepare_object(load_mesh(entry.path), GripperSpec())
+    centre = prepared.mesh.bounds.mean(axis=0)
+    body = {
+        "corpus": "demo",
+        "object_id": entry.object_id,
+        "grasps": [
+            {"x": float(centre[0]), "y": float(centre[1]), "z": 0.02, "phi": phi}
+            for phi in (0.0, 0.8, -0.8)
+        ]
+        + [{"x": float(centre[0]) + 0.3, "y": float(centre[1]), "z": 0.02, "phi": 0.0}],
+    }
+    response = client.post("/v1/evaluate/grasps", json=body, headers=AUTH)
+    assert response.status_code == 200, response.text
+    result = response.json()
+    assert len(result["label"]) == 4 and result["label"][3] == 0  # 30 cm away: nothing there
+    assert result["metrics"]["contact_found"][3] == 0.0
+    # Lazy: the tree's first group for every grasp, the fill-in only for coarse positives.
+    passed = sum(stage == "fine" for stage in result["stage"])
+    assert result["computed"].get("robust_trials", 0) == passed
+    missing = {**body, "object_id": "no/such.urdf"}
+    assert client.post("/v1/evaluate/grasps", json=missing, headers=AUTH).status_code == 404
+    assert client.post("/v1/evaluate/grasps", json=body).status_code == 401

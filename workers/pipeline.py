@@ -159,27 +159,51 @@ def object_metrics(
 ) -> ObjectMetrics:
     """Load, prepare, sample, compute contacts and centre: a store ready for any metric."""
     gripper = params.gripper
-    loaded = load_mesh(entry.path, params.limits)
-    row["content_hash"] = loaded.content_hash
-    prepared = prepare_object(loaded, gripper, params.prepare, cache_dir)
-    row.update(scale=prepared.scale, pose=prepared.pose.ravel().tolist(), mass=prepared.mass)
+    prepared = _prepare(entry, params, cache_dir, row)
     sampled = sample_candidates(prepared.mesh.bounds, gripper.max_opening, params.sampling)
     contacts = compute_contacts(prepared.mesh, sampled, gripper)
     candidates, contacts, sampled_id = centre_on_contacts(prepared.mesh, sampled, contacts, gripper)
-    context = ObjectContext(
+    context = _context(entry, params, prepared, candidates)
+    return ObjectMetrics(prepared, sampled, candidates, sampled_id, MetricStore(context, contacts))
+
+
+def _prepare(entry: CorpusEntry, params: JobParams, cache_dir: Path | None, row: dict[str, Any]):
+    loaded = load_mesh(entry.path, params.limits)
+    row["content_hash"] = loaded.content_hash
+    prepared = prepare_object(loaded, params.gripper, params.prepare, cache_dir)
+    row.update(scale=prepared.scale, pose=prepared.pose.ravel().tolist(), mass=prepared.mass)
+    return prepared
+
+
+def _context(entry: CorpusEntry, params: JobParams, prepared, candidates) -> ObjectContext:
+    return ObjectContext(
         mesh=prepared.mesh,
         candidates=candidates,
         center_of_mass=prepared.com,
         mass=prepared.mass,
         collision_path=prepared.collision_path,
         body_pose=prepared.body_pose,
-        gripper=gripper,
+        gripper=params.gripper,
         metric_params=params.metrics,
         trial_params=params.trial,
         seed=params.seed,
         object_id=entry.object_id,
     )
-    return ObjectMetrics(prepared, sampled, candidates, sampled_id, MetricStore(context, contacts))
+
+
+def grasps_metrics(
+    entry: CorpusEntry, params: JobParams, centers: np.ndarray, phis: np.ndarray
+) -> MetricStore:
+    """A metric store for given grasps of one object (prepared as a job would prepare it).
+
+    Parameters
+    ----------
+    centers : (n, 3) float64, metres, in the prepared object's world frame
+    phis : (n,) float64, radians
+    """
+    prepared = _prepare(entry, params, None, {})
+    grasps = Candidates(np.asarray(centers, np.float64), np.asarray(phis, np.float64))
+    return MetricStore(_context(entry, params, prepared, grasps))
 
 
 def label_grasps(store: MetricStore, params: JobParams) -> dict[str, np.ndarray]:
