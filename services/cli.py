@@ -391,4 +391,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    os._exit(main())
+    code = main()
+    # os._exit skips interpreter teardown (slow with EGL and PyBullet loaded), and with it
+    # Ray's atexit shutdown: stop the local Ray here, or its agents outlive us.
+    if "ray" in sys.modules and sys.modules["ray"].is_initialized():
+        sys.modules["ray"].shutdown()
+    os._exit(code)
