@@ -145,8 +145,15 @@ def _cmd_submit(args) -> int:
 
 
 def _cmd_coordinator(args) -> int:
+    import signal
     import socket
 
+    def stop(signum, frame):
+        # SIGTERM (docker stop, a pod's shutdown) exits like Ctrl-C: Ray is shut down and
+        # the running job stays "running" for the next coordinator to resume.
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)
     from gmd.services.coordinator import serve_jobs
 
     name = f"{socket.gethostname()}:{os.getpid()}"
@@ -203,6 +210,21 @@ def _bench_parser(commands) -> None:
     lazy.add_argument("--evaluator", default="default", help="evaluator directory")
     lazy.add_argument("--seed", type=int, default=0)
     lazy.set_defaults(handler=_cmd_bench_lazy)
+    service = kinds.add_parser(
+        "service", help="throughput with 1 and 2 workers, overhead, API latency at 100 rps"
+    )
+    service.add_argument("--objects", type=int, default=6, help="demo objects (default 6)")
+    service.add_argument("--seconds", type=float, default=10.0, help="API load duration")
+    service.set_defaults(handler=_cmd_bench_service)
+
+
+def _cmd_bench_service(args) -> int:
+    from gmd.services.bench import bench_service
+
+    if args.objects < 2 or args.seconds <= 0:
+        raise ValueError("--objects must be at least 2 and --seconds positive")
+    print(json.dumps(bench_service(args.objects, seconds=args.seconds), indent=2))
+    return 0
 
 
 def _cmd_bench_lazy(args) -> int:
