@@ -1,17 +1,75 @@
 """The job store: migrations, the queue, exactly-once shard commits, resumable events."""
 
+import os
 import sqlite3
 import threading
+from pathlib import Path
 
 import pytest
 
 from gmd.services.store import JobStore, sqlite_url
 
+PG_BIN = Path("/usr/lib/postgresql/15/bin")
 
-@pytest.fixture
-def store(tmp_path):
-    store = JobStore(sqlite_url(tmp_path / "jobs.db"))
+
+@pytest.fixture(scope="module")
+def postgres_url():
+    """A private PostgreSQL server on a Unix socket, for the duration of this module."""
+    import pwd
+    import shutil
+    import subprocess
+
+    if not (PG_BIN / "initdb").exists() or not shutil.which("runuser"):
+        pytest.skip("PostgreSQL 15 server binaries are not installed")
+    import tempfile
+
+    # Not under pytest's private (0700, root) folder: the server runs as "postgres".
+    data = Path(tempfile.mkdtemp(prefix="gmd-pg-"))
+    data.chmod(0o755)
+    user = pwd.getpwnam("postgres") if os.geteuid() == 0 else None
+    if user is not None:  # initdb refuses to run as root
+        os.chown(data, user.pw_uid, user.pw_gid)
+    run_as = ["runuser", "-u", "postgres", "--"] if user is not None else []
+    subprocess.run(
+        [*run_as, PG_BIN / "initdb", "-D", data / "db", "-A", "trust", "-U", "gmd"],
+        check=True,
+        capture_output=True,
+    )
+    options = f"-k {data} -c listen_addresses='' -p 54329"
+    subprocess.run(
+        [
+            *run_as,
+            PG_BIN / "pg_ctl",
+            "-D",
+            data / "db",
+            "-o",
+            options,
+            "-w",
+            "-l",
+            data / "log",
+            "start",
+        ],
+        check=True,
+        capture_output=True,
+    )
+    yield f"postgresql+psycopg://gmd@/postgres?host={data}&port=54329"
+    subprocess.run(
+        [*run_as, PG_BIN / "pg_ctl", "-D", data / "db", "-m", "immediate", "stop"],
+        capture_output=True,
+    )
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def store(request, tmp_path):
+    if request.param == "sqlite":
+        url = sqlite_url(tmp_path / "jobs.db")
+    else:
+        url = request.getfixturevalue("postgres_url")
+    store = JobStore(url)
     store.migrate()
+    if request.param == "postgresql":  # one server for the module: start each test empty
+        with store.engine.begin() as connection:
+            connection.exec_driver_sql("TRUNCATE events, objects, shards, jobs")
     return store
 
 
@@ -162,3 +220,38 @@ def test_submit_and_coordinator_commands(ray_session, tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["jobs_run"] == 1
     assert JobStore(url).job(job_id).state == "succeeded"
     assert main(["submit", "--db", url, "--out", out]) == 2  # neither corpus nor --demo
+
+
+def test_cancelling_a_running_job_stops_it_and_keeps_what_was_committed(
+    ray_session, store, tmp_path
+):
+    import json
+    import time
+
+    from gmd.services.coordinator import serve_jobs, submit_job
+    from gmd.workers.pipeline import JobParams
+    from gmd.workers.rendering import CameraParams
+    from gmd.workers.sampling import SamplingParams
+
+    params = JobParams(
+        sampling=SamplingParams(grid_step=0.02, n_angles=6),
+        camera=CameraParams(n_views=1, width=64, height=64),
+        shard_size=1,
+        evaluator="provisional",
+    )
+    job_id = submit_job(store, "demo", str(tmp_path / "data"), params, limit=12)
+    worker = threading.Thread(
+        target=serve_jobs, args=(JobStore(store.url), "c"), kwargs={"once": True}
+    )
+    worker.start()
+    while not any(s.state == "committed" for s in store.shards(job_id)):
+        time.sleep(0.1)
+    store.request_cancel(job_id)
+    worker.join(timeout=300)
+    assert not worker.is_alive()
+    job = store.job(job_id)
+    assert job.state == "cancelled"
+    committed = [s.shard_id for s in store.shards(job_id) if s.state == "committed"]
+    assert 1 <= len(committed) < 12
+    manifest = json.loads((tmp_path / "data" / "manifest.json").read_text())
+    assert sorted(manifest["shards"]) == committed
