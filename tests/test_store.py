@@ -26,7 +26,10 @@ def postgres_url():
     # Not under pytest's private (0700, root) folder: the server runs as "postgres".
     data = Path(tempfile.mkdtemp(prefix="gmd-pg-"))
     data.chmod(0o755)
-    user = pwd.getpwnam("postgres") if os.geteuid() == 0 else None
+    try:
+        user = pwd.getpwnam("postgres") if os.geteuid() == 0 else None
+    except KeyError:
+        pytest.skip("running as root without a postgres user to run the server as")
     if user is not None:  # initdb refuses to run as root
         os.chown(data, user.pw_uid, user.pw_gid)
     run_as = ["runuser", "-u", "postgres", "--"] if user is not None else []
