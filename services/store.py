@@ -160,7 +160,7 @@ class JobStore:
         with self.session() as s, s.begin():
             s.add(job)
             s.flush()  # the event refers to the job; there is no relationship to order them
-            s.add(Event(job_id=job.id, kind="queued", data={"state": "queued"}, created=_now()))
+            _event(s, job.id, "queued", {"state": "queued"})
         return job
 
     def job(self, job_id: str) -> Job | None:
@@ -187,7 +187,7 @@ class JobStore:
             ).rowcount
             if not claimed:  # another coordinator was faster
                 return None
-            s.add(Event(job_id=queued, kind="state", data={"state": "running"}, created=_now()))
+            _event(s, queued, "state", {"state": "running"})
         return self.job(queued)
 
     def unfinished_jobs(self) -> list[Job]:
@@ -202,9 +202,7 @@ class JobStore:
                 return None
             if job.state == "queued":
                 job.state, job.finished = "cancelled", _now()
-                s.add(
-                    Event(job_id=job_id, kind="state", data={"state": "cancelled"}, created=_now())
-                )
+                _event(s, job_id, "state", {"state": "cancelled"})
             elif job.state == "running":
                 job.cancel_requested = True
         return self.job(job_id)
@@ -215,14 +213,7 @@ class JobStore:
         with self.session() as s, s.begin():
             job = s.get(Job, job_id)
             job.state, job.finished, job.error = state, _now(), error
-            s.add(
-                Event(
-                    job_id=job_id,
-                    kind="state",
-                    data={"state": state, "error": error},
-                    created=_now(),
-                )
-            )
+            _event(s, job_id, "state", {"state": state, "error": error})
 
     # -- shards and objects -----------------------------------------------------------------
 
@@ -292,28 +283,14 @@ class JobStore:
                         seconds=row.get("seconds"),
                     )
                 )
-            s.add(
-                Event(
-                    job_id=job_id,
-                    kind="shard",
-                    data={"shard_id": shard_id, **counts},
-                    created=_now(),
-                )
-            )
+            _event(s, job_id, "shard", {"shard_id": shard_id, **counts})
         return True
 
     def fail_shard(self, job_id: str, shard_id: str, error: str) -> None:
         with self.session() as s, s.begin():
             shard = s.get(Shard, (job_id, shard_id))
             shard.state, shard.finished, shard.error = "failed", _now(), error
-            s.add(
-                Event(
-                    job_id=job_id,
-                    kind="shard_failed",
-                    data={"shard_id": shard_id, "error": error},
-                    created=_now(),
-                )
-            )
+            _event(s, job_id, "shard_failed", {"shard_id": shard_id, "error": error})
 
     def failed_objects(self, job_id: str) -> list[ObjectRow]:
         with self.session() as s:
@@ -334,6 +311,11 @@ class JobStore:
                 .limit(limit)
             )
             return list(s.scalars(query))
+
+
+def _event(session: Session, job_id: str, kind: str, data: dict[str, Any]) -> None:
+    """Record a progress event in the caller's transaction."""
+    session.add(Event(job_id=job_id, kind=kind, data=data, created=_now()))
 
 
 def _sqlite_pragmas(connection, _record) -> None:
