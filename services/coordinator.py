@@ -189,6 +189,9 @@ def run_job(
             progress.errors.extend(o for o in summary["objects"] if o["status"] == "failed")
             if on_progress:
                 on_progress(progress)
+    # Nothing is in flight any more: a temporary shard left now belongs to a task whose
+    # worker or node died after writing it (Ray ran the task again elsewhere).
+    remove_stale_temps(out)
     return progress
 
 
