@@ -61,17 +61,25 @@ def unpack(archive: Path, corpora: Path, max_bytes: int) -> tuple[str, int, int]
     return corpus_id, files, size
 
 
+def _check_listing(members: list[tuple[str, bool, int]], budget: int) -> None:
+    """Refuse an archive by its listing (name, is a link, size) before unpacking anything."""
+    if len(members) > MAX_MEMBERS:
+        raise UploadRejected(f"the archive has more than {MAX_MEMBERS} members")
+    for name, is_link, _ in members:
+        _safe_name(name)
+        if is_link:
+            raise UploadRejected(f"archive member {name!r} is a link")
+    if sum(size for _, _, size in members) > budget:
+        raise UploadRejected("the archive unpacks to too much data")
+
+
 def _unzip(archive: Path, target: Path, budget: int) -> tuple[int, int]:
     with zipfile.ZipFile(archive) as handle:
         members = handle.infolist()
-        if len(members) > MAX_MEMBERS:
-            raise UploadRejected(f"the archive has more than {MAX_MEMBERS} members")
-        for member in members:
-            _safe_name(member.filename)
-            if stat.S_ISLNK(member.external_attr >> 16):
-                raise UploadRejected(f"archive member {member.filename!r} is a link")
-        if sum(m.file_size for m in members) > budget:
-            raise UploadRejected("the archive unpacks to too much data")
+        _check_listing(
+            [(m.filename, stat.S_ISLNK(m.external_attr >> 16), m.file_size) for m in members],
+            budget,
+        )
         files = size = 0
         for member in members:
             if member.is_dir():
@@ -92,16 +100,13 @@ def _unzip(archive: Path, target: Path, budget: int) -> tuple[int, int]:
 def _untar(archive: Path, target: Path, budget: int) -> tuple[int, int]:
     with tarfile.open(archive) as handle:
         members = handle.getmembers()
-        if len(members) > MAX_MEMBERS:
-            raise UploadRejected(f"the archive has more than {MAX_MEMBERS} members")
+        _check_listing(
+            [(m.name, m.issym() or m.islnk(), m.size if m.isfile() else 0) for m in members],
+            budget,
+        )
         for member in members:
-            _safe_name(member.name)
-            if member.issym() or member.islnk():
-                raise UploadRejected(f"archive member {member.name!r} is a link")
             if not (member.isfile() or member.isdir()):
                 raise UploadRejected(f"archive member {member.name!r} is not a file")
-        if sum(m.size for m in members if m.isfile()) > budget:
-            raise UploadRejected("the archive unpacks to too much data")
         # The data filter re-checks paths and strips permissions we do not want.
         handle.extractall(target, filter="data")
         files = [m for m in members if m.isfile()]

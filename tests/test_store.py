@@ -9,6 +9,21 @@ import pytest
 
 from gmd.services.store import JobStore, sqlite_url
 
+
+def tiny_job(grid_step: float, n_angles: int):
+    """Job parameters that annotate a demo object in about a second."""
+    from gmd.workers.pipeline import JobParams
+    from gmd.workers.rendering import CameraParams
+    from gmd.workers.sampling import SamplingParams
+
+    return JobParams(
+        sampling=SamplingParams(grid_step=grid_step, n_angles=n_angles),
+        camera=CameraParams(n_views=1, width=64, height=64),
+        shard_size=1,
+        evaluator="provisional",
+    )
+
+
 PG_BIN = Path("/usr/lib/postgresql/15/bin")
 
 
@@ -163,16 +178,8 @@ def test_state_survives_a_new_process_and_cancel_is_recorded(store):
 def test_the_coordinator_runs_queued_jobs_and_records_every_shard(ray_session, store, tmp_path):
     from gmd.schema import open_dataset
     from gmd.services.coordinator import serve_jobs, submit_job
-    from gmd.workers.pipeline import JobParams
-    from gmd.workers.rendering import CameraParams
-    from gmd.workers.sampling import SamplingParams
 
-    params = JobParams(
-        sampling=SamplingParams(grid_step=0.03, n_angles=4),
-        camera=CameraParams(n_views=1, width=64, height=64),
-        shard_size=1,
-        evaluator="provisional",
-    )
+    params = tiny_job(0.03, 4)
     good = submit_job(store, "demo", str(tmp_path / "good"), params, limit=2)
     bad = submit_job(store, "demo", str(tmp_path / "bad"), params, limit=1)
     # A corrupt parameter set fails its job, not the coordinator.
@@ -232,16 +239,8 @@ def test_cancelling_a_running_job_stops_it_and_keeps_what_was_committed(
     import time
 
     from gmd.services.coordinator import serve_jobs, submit_job
-    from gmd.workers.pipeline import JobParams
-    from gmd.workers.rendering import CameraParams
-    from gmd.workers.sampling import SamplingParams
 
-    params = JobParams(
-        sampling=SamplingParams(grid_step=0.02, n_angles=6),
-        camera=CameraParams(n_views=1, width=64, height=64),
-        shard_size=1,
-        evaluator="provisional",
-    )
+    params = tiny_job(0.02, 6)
     job_id = submit_job(store, "demo", str(tmp_path / "data"), params, limit=12)
     worker = threading.Thread(
         target=serve_jobs, args=(JobStore(store.url), "c"), kwargs={"once": True}
