@@ -7,17 +7,19 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 # Mesa's EGL and software OpenGL (llvmpipe): pyrender renders offscreen with these.
 EGL_PACKAGES := libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libopengl0 libgbm1
+# Debian's Chromium: the browser tests of the dashboard and labelling page drive it.
+TEST_PACKAGES := chromium
 DEMO_OUT ?= demo-dataset
 # A 1 cm grid and 10 angles keep the demo to minutes on two cores; the paper's density is
 # `gmd run --demo` (5 mm, 20 angles), about 8x the candidates.
 DEMO_FLAGS ?= --grid-step 0.01 --angles 10
 
-.PHONY: demo test lint format system-deps clean
+.PHONY: demo test lint format system-deps test-system-deps clean
 
 demo: system-deps $(STAMP)
 	$(BIN)/gmd run --demo $(DEMO_FLAGS) --out $(DEMO_OUT)
 
-test: system-deps $(STAMP)
+test: system-deps test-system-deps $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/pytest
@@ -30,16 +32,23 @@ format: $(STAMP)
 	$(BIN)/ruff format .
 	$(BIN)/ruff check --fix .
 
-# apt-get only when a library is missing, so a provisioned machine needs no root.
-system-deps:
-	@missing=""; for pkg in $(EGL_PACKAGES); do \
+# apt-get only when a package is missing, so a provisioned machine needs no root.
+define apt_install
+	@missing=""; for pkg in $(1); do \
 		dpkg-query -W -f='$${Status}' $$pkg 2>/dev/null | grep -q "install ok installed" || missing="$$missing $$pkg"; \
 	done; \
 	if [ -n "$$missing" ]; then \
-		echo "installing system libraries for headless rendering:$$missing"; \
+		echo "installing system packages:$$missing"; \
 		SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
 		$$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq --no-install-recommends $$missing; \
 	fi
+endef
+
+system-deps:
+	$(call apt_install,$(EGL_PACKAGES))
+
+test-system-deps:
+	$(call apt_install,$(TEST_PACKAGES))
 
 # requirements.lock is the exact, tested set (pip freeze of a working .venv).
 $(STAMP): requirements.lock pyproject.toml

@@ -9,6 +9,14 @@ from gmd.schema.conventions import (
     project_points,
     wrap_angle,
 )
+from gmd.schema.grasps import PlanarGrasps
+from gmd.schema.loader import (
+    GraspImageDataset,
+    collate,
+    grasp_targets,
+    split_by_object,
+    with_targets,
+)
 from gmd.schema.metrics import METRIC_GROUPS, METRIC_NAMES
 from gmd.schema.reader import Dataset, ImageRecord, open_dataset
 from gmd.schema.tables import GRASPS_SCHEMA, OBJECTS_SCHEMA, SCHEMA_VERSION
@@ -20,6 +28,12 @@ __all__ = [
     "OBJECTS_SCHEMA",
     "SCHEMA_VERSION",
     "Dataset",
+    "GraspImageDataset",
+    "PlanarGrasps",
+    "collate",
+    "grasp_targets",
+    "split_by_object",
+    "with_targets",
     "ImageRecord",
     "grasp_corners",
     "open_dataset",

@@ -57,3 +57,20 @@ def write_box(tmp_path):
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)
+
+
+@pytest.fixture(scope="session")
+def small_dataset(ray_session, tmp_path_factory):
+    """A real dataset made by ``gmd run``: two demo objects, one shard each, two views of
+    160 px, labelled by the shipped evaluator. Shared read-only by the consumer tests."""
+    import contextlib
+    import io
+
+    from gmd.services.cli import main
+
+    out = tmp_path_factory.mktemp("small") / "dataset"
+    args = ["run", "--demo", "--limit", "2", "--shard-size", "1", "--out", str(out)]
+    args += ["--grid-step", "0.01", "--angles", "8", "--views", "2", "--image-size", "160"]
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main([*args, "--no-progress"]) == 0
+    return out

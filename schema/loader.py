@@ -1,0 +1,230 @@
+"""Training-side access: a map-style dataset of images and grasps, GR-ConvNet targets, and
+splits by object.
+
+Nothing here imports torch: a PyTorch DataLoader takes any object with ``__len__`` and
+``__getitem__``, and ``collate`` returns tensors only when torch is installed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from gmd.schema.grasps import PlanarGrasps
+from gmd.schema.reader import Dataset, open_dataset
+
+
+def split_by_object(
+    object_ids: Sequence[str], fractions: Mapping[str, float], seed: int = 0
+) -> dict[str, list[str]]:
+    """Assign whole objects to named splits, so no object is in two splits.
+
+    Parameters
+    ----------
+    object_ids : object ids (repeats are ignored)
+    fractions : split name to share of the objects, e.g. ``{"train": 0.8, "test": 0.2}``;
+        the shares must sum to 1
+    seed : the permutation's seed; the same ids and seed give the same splits
+
+    Returns
+    -------
+    splits : split name to its sorted object ids. Counts are the shares times the number of
+        objects, rounded by largest remainder, so they sum to the number of objects.
+    """
+    if not fractions or any(f < 0 for f in fractions.values()):
+        raise ValueError(f"fractions must be non-negative shares, got {dict(fractions)}")
+    if not math.isclose(sum(fractions.values()), 1.0, abs_tol=1e-6):
+        raise ValueError(f"fractions must sum to 1, got {sum(fractions.values())}")
+    unique = sorted(set(object_ids))
+    exact = np.array([f * len(unique) for f in fractions.values()])
+    counts = np.floor(exact).astype(int)
+    # Largest remainders get the objects that flooring left over.
+    for i in np.argsort(-(exact - counts), kind="stable")[: len(unique) - counts.sum()]:
+        counts[i] += 1
+    order = np.random.default_rng(seed).permutation(len(unique))
+    bounds = np.concatenate([[0], np.cumsum(counts)])
+    return {
+        name: sorted(unique[i] for i in order[bounds[k] : bounds[k + 1]])
+        for k, name in enumerate(fractions)
+    }
+
+
+def grasp_targets(
+    grasps: PlanarGrasps, shape: tuple[int, int], shrink: float = 1 / 3
+) -> dict[str, np.ndarray]:
+    """GG-CNN / GR-ConvNet training maps from the positive grasps of one image.
+
+    Each positive grasp paints its rectangle, shortened along the opening to ``shrink`` of
+    its width as GG-CNN does (the centre of a grasp is where it is good), with its quality,
+    angle and width. Where rectangles overlap the higher quality wins.
+
+    Parameters
+    ----------
+    grasps : the image's grasps; only positives (label 1, or all when unlabelled) paint.
+        The quality is ``grasps.quality`` where set, else 1.
+    shape : (h, w) of the image
+    shrink : fraction of the opening width painted, centred on the grasp
+
+    Returns
+    -------
+    maps : dict of (h, w) float32: ``quality`` in [0, 1]; ``cos`` and ``sin`` of twice the
+        image angle (radians from +u towards +v; twice, so the two directions of an axis
+        agree); ``width``, the opening in pixels (0 where no grasp painted)
+    """
+    h, w = shape
+    quality_map = np.zeros(shape, np.float32)
+    angle_map = np.zeros(shape, np.float32)
+    width_map = np.zeros(shape, np.float32)
+    if grasps.labels is not None:
+        grasps = grasps.positives
+    quality = np.ones(len(grasps)) if grasps.quality is None else grasps.quality
+    rows, cols = np.mgrid[0:h, 0:w]
+    # One painted rectangle per positive: a few hundred per image, each touching a small
+    # box of pixels, so a loop over grasps with vectorised pixels is the cheap way round.
+    for i in np.argsort(quality, kind="stable"):
+        (u, v), angle, width, jaw = (
+            grasps.center[i],
+            grasps.angle[i],
+            grasps.width[i],
+            grasps.jaw[i],
+        )
+        half_along, half_across = width * shrink / 2, jaw / 2
+        reach = math.hypot(half_along, half_across)
+        r0, r1 = max(int(v - reach), 0), min(int(v + reach) + 2, h)
+        c0, c1 = max(int(u - reach), 0), min(int(u + reach) + 2, w)
+        if r0 >= r1 or c0 >= c1:
+            continue
+        du, dv = cols[r0:r1, c0:c1] - u, rows[r0:r1, c0:c1] - v
+        along = du * math.cos(angle) + dv * math.sin(angle)
+        across = -du * math.sin(angle) + dv * math.cos(angle)
+        inside = (np.abs(along) <= half_along) & (np.abs(across) <= half_across)
+        quality_map[r0:r1, c0:c1][inside] = quality[i]
+        angle_map[r0:r1, c0:c1][inside] = angle
+        width_map[r0:r1, c0:c1][inside] = width
+    painted = quality_map > 0
+    return {
+        "quality": quality_map,
+        "cos": np.where(painted, np.cos(2 * angle_map), 0).astype(np.float32),
+        "sin": np.where(painted, np.sin(2 * angle_map), 0).astype(np.float32),
+        "width": width_map,
+    }
+
+
+class GraspImageDataset:
+    """Map-style dataset of a GMD dataset's images: item ``i`` is one depth image and its
+    grasps. A PyTorch DataLoader takes it as is (use ``collate`` for batches).
+
+    Parameters
+    ----------
+    dataset : a ``Dataset`` or a local path / fsspec URL
+    objects : only images of these object ids (a split from ``split_by_object``), or all
+    transform : called on each item dict, returns the item (e.g. adds ``grasp_targets``)
+    quality_column : a grasps.parquet column carried as ``PlanarGrasps.quality``
+
+    Items are dicts: ``depth`` (h, w) float32 metres, ``grasps`` PlanarGrasps (labels
+    included), ``object_id``, ``shard_id``, ``image_id``, ``intrinsics`` (3, 3) and
+    ``extrinsics`` (4, 4) float64.
+    """
+
+    def __init__(
+        self,
+        dataset: Dataset | str,
+        objects: Sequence[str] | None = None,
+        transform: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
+        quality_column: str | None = None,
+    ):
+        self.dataset = dataset if isinstance(dataset, Dataset) else open_dataset(str(dataset))
+        self.transform = transform
+        self.quality_column = quality_column
+        wanted = None if objects is None else set(objects)
+        self._index: list[tuple[str, int]] = []
+        self._object_of: dict[tuple[str, int], str] = {}
+        for shard_id in self.dataset.shard_ids:
+            group = self.dataset.images_group(shard_id)
+            names = self.dataset.objects(shard_id).column("object_id").to_pylist()
+            for image_id, row in enumerate(group["object_index"][...]):
+                object_id = names[row]
+                if wanted is None or object_id in wanted:
+                    self._index.append((shard_id, image_id))
+                    self._object_of[(shard_id, image_id)] = object_id
+        # Opened on first use in each process, so a DataLoader's workers each open their own.
+        self._shards: dict[str, tuple[Any, dict[int, Any]]] = {}
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    @property
+    def object_ids(self) -> list[str]:
+        """The distinct objects of this dataset's images, sorted."""
+        return sorted(set(self._object_of.values()))
+
+    def split(self, fractions: Mapping[str, float], seed: int = 0) -> dict[str, GraspImageDataset]:
+        """Datasets of disjoint object sets (``split_by_object``), sharing this transform."""
+        return {
+            name: GraspImageDataset(self.dataset, ids, self.transform, self.quality_column)
+            for name, ids in split_by_object(self.object_ids, fractions, seed).items()
+        }
+
+    def _shard(self, shard_id: str):
+        if shard_id not in self._shards:
+            table = self.dataset.grasps(shard_id)
+            image_ids = table.column("image_id").to_numpy()
+            order = np.argsort(image_ids, kind="stable")
+            starts = np.searchsorted(image_ids[order], np.arange(image_ids.max(initial=-1) + 2))
+            rows = {i: table.take(order[starts[i] : starts[i + 1]]) for i in range(len(starts) - 1)}
+            self._shards[shard_id] = (self.dataset.images_group(shard_id), rows)
+        return self._shards[shard_id]
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"index {index} out of range for {len(self)} images")
+        shard_id, image_id = self._index[index]
+        group, rows = self._shard(shard_id)
+        extrinsics = group["extrinsics"][image_id]
+        table = rows.get(image_id)
+        if table is None:
+            table = self.dataset.grasps(shard_id).slice(0, 0)
+        item = {
+            "depth": group["depth"][image_id],
+            "grasps": PlanarGrasps.from_table(table, extrinsics, self.quality_column),
+            "object_id": self._object_of[(shard_id, image_id)],
+            "shard_id": shard_id,
+            "image_id": image_id,
+            "intrinsics": group["intrinsics"][image_id],
+            "extrinsics": extrinsics,
+        }
+        return self.transform(item) if self.transform else item
+
+
+def with_targets(item: dict[str, Any], shrink: float = 1 / 3) -> dict[str, Any]:
+    """A ``transform`` adding ``grasp_targets`` maps of the item's grasps as ``targets``."""
+    item["targets"] = grasp_targets(item["grasps"], item["depth"].shape, shrink)
+    return item
+
+
+def collate(batch: list[dict[str, Any]]) -> dict[str, Any]:
+    """Batch items whose grasps differ in number: arrays are stacked (as torch tensors when
+    torch is installed), grasps and ids stay lists."""
+    try:
+        import torch
+
+        def stack(values):
+            return torch.from_numpy(np.stack(values))
+    except ImportError:
+
+        def stack(values):
+            return np.stack(values)
+
+    out: dict[str, Any] = {}
+    for key, value in batch[0].items():
+        values = [item[key] for item in batch]
+        if isinstance(value, np.ndarray):
+            out[key] = stack(values)
+        elif isinstance(value, dict):
+            out[key] = {k: stack([v[k] for v in values]) for k in value}
+        else:
+            out[key] = values
+    return out
