@@ -167,15 +167,40 @@ def _cmd_coordinator(args) -> int:
 def _preview_parser(commands) -> None:
     preview = commands.add_parser(
         "preview",
-        help="draw one image of a dataset with its grasps as a PNG",
-        description="Draw a depth image with its grasps: positives green, negatives red.",
+        help="draw a dataset's images with their grasps, and per-dataset plots, as PNGs",
+        description="Draw a depth image (or a grid of them) with its grasps: positives green, "
+        "negatives red; with --plots also label balance, grasps per object and metric "
+        "distributions. Prints a JSON summary of the files written.",
     )
     preview.add_argument("dataset", help="dataset directory or fsspec URL")
-    preview.add_argument("--out", default="preview.png", help="PNG to write")
     preview.add_argument(
+        "--out", default="preview.png", help="PNG to write: the image, or the grid with --grid"
+    )
+    which = preview.add_mutually_exclusive_group()
+    which.add_argument(
         "--image", type=int, default=None, help="image number (default: the first with grasps)"
     )
+    which.add_argument(
+        "--grid",
+        type=int,
+        default=None,
+        metavar="N",
+        help="draw a grid of N images spread over shards and objects instead of one image",
+    )
+    preview.add_argument(
+        "--columns", type=int, default=None, help="grid columns (default: about sqrt(N))"
+    )
+    preview.add_argument(
+        "--seed", type=int, default=0, help="which images the grid shows and grasps are drawn"
+    )
     preview.add_argument("--max-grasps", type=int, default=25, help="grasps drawn per label")
+    preview.add_argument(
+        "--plots",
+        default=None,
+        metavar="DIR",
+        help="also write label_balance.png, grasps_per_object.png and "
+        "metric_distributions.png into DIR (needs matplotlib)",
+    )
     preview.set_defaults(handler=_cmd_preview)
 
 
@@ -369,10 +394,32 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_preview(args) -> int:
-    from gmd.schema.preview import draw_preview
+    from gmd.schema.preview import draw_grid, draw_preview, plot_dataset
+    from gmd.schema.reader import open_dataset
 
-    path = draw_preview(args.dataset, Path(args.out), args.image, args.max_grasps)
-    print(path)
+    if args.max_grasps < 0:
+        raise ValueError("--max-grasps must be at least 0")
+    if args.columns is not None and args.grid is None:
+        raise ValueError("--columns arranges a grid: give --grid N too")
+    dataset = open_dataset(args.dataset)  # once, for the image and the plots
+    summary: dict = {"dataset": args.dataset}
+    if args.grid is not None:
+        grid = draw_grid(dataset, args.out, args.grid, args.columns, args.max_grasps, args.seed)
+        summary["grid"] = {
+            "path": str(grid.path),
+            "columns": grid.columns,
+            "images": [dataclasses.asdict(cell) for cell in grid.cells],
+        }
+    else:
+        path = draw_preview(dataset, Path(args.out), args.image, args.max_grasps, args.seed)
+        summary["preview"] = str(path)
+    if args.plots is not None:
+        try:
+            summary["plots"] = [str(path) for path in plot_dataset(dataset, args.plots)]
+        except ModuleNotFoundError as error:
+            # A missing optional package is a user's setup error: one line, not a traceback.
+            raise ValueError(str(error)) from error
+    print(json.dumps(summary, indent=2))
     return 0
 
 
