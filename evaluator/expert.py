@@ -1,8 +1,8 @@
 """Expert sets: labelled grasp candidates the evaluator learns from.
 
 An expert set is one Parquet file (``EXPERT_SCHEMA``): per row an object, a grasp pose in
-that object's prepared world frame, a label, who gave it (``annotator``) and how
-(``origin``), and the 36 metrics (null where not yet computed). The automatic reference
+that object's prepared world frame, a label, who gave it (``annotator``), how
+(``origin``) and when (``labelled``, where known), and the 36 metrics (null where not yet computed). The automatic reference
 protocol below labels exhaustive-mode candidates conservatively; its rows carry
 ``origin = "reference-auto"`` and ``annotator = "gmd-reference-protocol"`` and are never to
 be read as human labels.
@@ -20,7 +20,7 @@ import pyarrow.parquet as pq
 
 from gmd.schema.metrics import METRIC_NAMES, METRIC_SPECS
 
-EXPERT_SET_VERSION = "1.0"
+EXPERT_SET_VERSION = "1.1"  # 1.1: labelled (when the label was given)
 ORIGINS = ("reference-auto", "labelling-page", "import")
 REFERENCE_ANNOTATOR = "gmd-reference-protocol"
 
@@ -41,6 +41,7 @@ EXPERT_SCHEMA = pa.schema(
         _field("annotator", pa.string(), "who labelled it (a person, or the protocol)"),
         _field("origin", pa.string(), "how: " + "/".join(ORIGINS)),
         _field("stratum", pa.string(), "reference protocol stratum, else null", True),
+        _field("labelled", pa.timestamp("us", tz="UTC"), "when the label was given", True),
     ]
     + [
         _field(m.name, pa.float64(), f"metric {m.name}; null = not computed", True, m.unit)

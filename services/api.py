@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import secrets
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Annotated, Any
@@ -19,12 +18,15 @@ from typing import Annotated, Any
 import numpy as np
 from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Request, status
 from fastapi.responses import FileResponse, JSONResponse
-from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.sse import EventSourceResponse, ServerSentEvent
+from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
 
+from gmd.services.auth import require_token
+from gmd.services.labelling import CandidateViews
 from gmd.services.settings import Settings, get_settings
 from gmd.services.store import FINISHED, JobStore
+from gmd.services.web import WEB_DIR, labelling, pages, previews
 
 EVENT_POLL_SECONDS = 0.5
 
@@ -125,23 +127,6 @@ class CorpusPublic(BaseModel):
 
 
 # -- dependencies -----------------------------------------------------------------------------
-
-bearer = HTTPBearer(auto_error=False)
-
-
-def require_token(
-    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
-    settings: Annotated[Settings, Depends(get_settings)],
-) -> None:
-    if settings.api.dev_mode:
-        return
-    given = credentials.credentials if credentials else ""
-    if not secrets.compare_digest(given.encode(), (settings.api.token or "").encode()):
-        raise HTTPException(
-            status.HTTP_401_UNAUTHORIZED,
-            "a valid bearer token is required for this call",
-            headers={"WWW-Authenticate": "Bearer"},
-        )
 
 
 def job_store(request: Request) -> JobStore:
@@ -561,7 +546,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.store = store
         app.state.physics_lock = asyncio.Lock()
         app.state.evaluator = await asyncio.to_thread(Evaluator.load, default_evaluator_path())
+        app.state.labelling_orders = {}
+        app.state.candidate_views = CandidateViews(active.data_root)
         yield
+        await asyncio.to_thread(app.state.candidate_views.close)
         store.engine.dispose()
 
     def operation_id(route) -> str:
@@ -576,9 +564,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     if settings is not None:
         app.dependency_overrides[get_settings] = lambda: settings
     v1 = APIRouter(prefix="/v1")
-    for router in (jobs, shards, corpora, evaluator):
+    for router in (jobs, shards, previews, corpora, evaluator, labelling):
         v1.include_router(router)
     app.include_router(v1)
+    app.include_router(pages)
+    app.mount("/static", StaticFiles(directory=WEB_DIR), name="static")
 
     @app.get("/healthz", tags=["health"])
     async def healthz(request: Request) -> dict:

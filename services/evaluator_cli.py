@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -33,6 +34,23 @@ def register(commands) -> None:
     imported.add_argument("file", help="CSV or Parquet with object_id, x, y, z, phi, label")
     imported.add_argument("--out", required=True, help="expert-set Parquet to write")
     imported.set_defaults(handler=_cmd_import)
+
+    labels = kinds.add_parser(
+        "labels", help="export the labelling page's labels of a pool as an expert set"
+    )
+    labels.add_argument("pool", help="pool name (reference-demo, or a file in DATA_ROOT/pools)")
+    labels.add_argument("--out", required=True, help="expert-set Parquet to write")
+    labels.add_argument(
+        "--database",
+        default=os.environ.get("GMD_DATABASE_URL", "sqlite:///gmd-jobs.db"),
+        help="the API's job store URL ($GMD_DATABASE_URL, else sqlite:///gmd-jobs.db)",
+    )
+    labels.add_argument(
+        "--data-root",
+        default=os.environ.get("GMD_DATA_ROOT", "gmd-data"),
+        help="the API's data root, where pools/ lies ($GMD_DATA_ROOT, else gmd-data)",
+    )
+    labels.set_defaults(handler=_cmd_labels)
 
     train = commands.add_parser("train-evaluator", help="train both stages on an expert set")
     train.add_argument("expert_set", help="expert-set Parquet with the 36 metrics")
@@ -112,6 +130,30 @@ def _cmd_import(args) -> int:
             indent=2,
         )
     )
+    return 0
+
+
+def _cmd_labels(args) -> int:
+    from gmd.evaluator.expert import write_expert_set
+    from gmd.services.labelling import export_expert_set, load_pool
+    from gmd.services.store import JobStore
+
+    pool = load_pool(args.pool, Path(args.data_root))
+    store = JobStore(args.database)
+    store.migrate()
+    table = export_expert_set(pool, store.labels(args.pool))
+    if not table.num_rows:
+        print(f"error: pool {args.pool} has no accepted or rejected candidates", file=sys.stderr)
+        return 1
+    write_expert_set(table, args.out)
+    labels = table.column("label").to_numpy()
+    summary = {
+        "expert_set": str(Path(args.out).resolve()),
+        "rows": table.num_rows,
+        "positives": int(labels.sum()),
+        "annotators": sorted(set(table.column("annotator").to_pylist())),
+    }
+    print(json.dumps(summary, indent=2))
     return 0
 
 

@@ -1,5 +1,5 @@
 """The job store: jobs, shards, objects and progress events, the durable queue between the
-API and the coordinator.
+API and the coordinator; and the expert labels given on the labelling page.
 
 SQLAlchemy over SQLite in WAL mode by default (one file, readers never block the writer),
 PostgreSQL by URL. The schema is versioned with Alembic (``services/migrations``); every
@@ -99,6 +99,24 @@ class Event(Base):
     kind: Mapped[str] = mapped_column(String(32))
     data: Mapped[dict] = mapped_column(JSON)
     created: Mapped[datetime.datetime] = mapped_column(DateTime(timezone=True))
+
+
+class Label(Base):
+    """One expert's decision on one candidate of a labelling pool."""
+
+    __tablename__ = "labels"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    pool: Mapped[str] = mapped_column(String(128), index=True)
+    candidate: Mapped[int] = mapped_column(Integer)  # row of the pool file
+    candidate_key: Mapped[str] = mapped_column(Text)  # object and pose, to catch a changed pool
+    object_id: Mapped[str] = mapped_column(Text)
+    decision: Mapped[str] = mapped_column(String(8))  # one of DECISIONS
+    annotator: Mapped[str] = mapped_column(String(128))
+    created: Mapped[datetime.datetime] = mapped_column(DateTime(timezone=True))
+
+
+DECISIONS = ("accept", "reject", "skip")
 
 
 def sqlite_url(path: str | Path) -> str:
@@ -311,6 +329,54 @@ class JobStore:
                 .limit(limit)
             )
             return list(s.scalars(query))
+
+    # -- expert labels ------------------------------------------------------------------------
+
+    def add_label(
+        self,
+        pool: str,
+        candidate: int,
+        candidate_key: str,
+        object_id: str,
+        decision: str,
+        annotator: str,
+    ) -> Label:
+        if decision not in DECISIONS:
+            raise ValueError(f"decision must be one of {DECISIONS}, got {decision!r}")
+        label = Label(
+            pool=pool,
+            candidate=candidate,
+            candidate_key=candidate_key,
+            object_id=object_id,
+            decision=decision,
+            annotator=annotator,
+            created=_now(),
+        )
+        with self.session() as s, s.begin():
+            s.add(label)
+        return label
+
+    def labels(self, pool: str, annotator: str | None = None) -> list[Label]:
+        """A pool's labels in the order they were given, of one annotator or of all."""
+        with self.session() as s:
+            query = select(Label).where(Label.pool == pool).order_by(Label.id)
+            if annotator is not None:
+                query = query.where(Label.annotator == annotator)
+            return list(s.scalars(query))
+
+    def undo_label(self, pool: str, annotator: str) -> Label | None:
+        """Remove the annotator's latest label in the pool and return it (None if none)."""
+        with self.session() as s, s.begin():
+            query = (
+                select(Label)
+                .where(Label.pool == pool, Label.annotator == annotator)
+                .order_by(Label.id.desc())
+                .limit(1)
+            )
+            label = s.scalars(query).first()
+            if label is not None:
+                s.delete(label)
+            return label
 
 
 def _event(session: Session, job_id: str, kind: str, data: dict[str, Any]) -> None:

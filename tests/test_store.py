@@ -87,18 +87,18 @@ def store(request, tmp_path):
     store.migrate()
     if request.param == "postgresql":  # one server for the module: start each test empty
         with store.engine.begin() as connection:
-            connection.exec_driver_sql("TRUNCATE events, objects, shards, jobs")
+            connection.exec_driver_sql("TRUNCATE events, objects, shards, jobs, labels")
     return store
 
 
 def test_migrations_create_a_versioned_schema_in_wal_mode(tmp_path):
     path = tmp_path / "jobs.db"
     store = JobStore(sqlite_url(path))
-    assert store.migrate() == "0001"
-    assert store.migrate() == "0001"  # a current database is left alone
+    assert store.migrate() == "0002"
+    assert store.migrate() == "0002"  # a current database is left alone
     with sqlite3.connect(path) as db:
         tables = {row[0] for row in db.execute("select name from sqlite_master where type='table'")}
-        assert {"jobs", "shards", "objects", "events", "alembic_version"} <= tables
+        assert {"jobs", "shards", "objects", "events", "labels", "alembic_version"} <= tables
         assert db.execute("pragma journal_mode").fetchone()[0] == "wal"
 
 
@@ -257,3 +257,20 @@ def test_cancelling_a_running_job_stops_it_and_keeps_what_was_committed(
     assert 1 <= len(committed) < 12
     manifest = json.loads((tmp_path / "data" / "manifest.json").read_text())
     assert sorted(manifest["shards"]) == committed
+
+
+def test_labels_are_kept_per_annotator_in_order_and_undone_latest_first(store):
+    store.add_label("pool-a", 3, "k3", "mug", "accept", "ada")
+    store.add_label("pool-a", 5, "k5", "mug", "reject", "bob")
+    store.add_label("pool-a", 7, "k7", "duck", "skip", "ada")
+    store.add_label("pool-b", 3, "k3", "mug", "reject", "ada")
+    assert [label.candidate for label in store.labels("pool-a")] == [3, 5, 7]
+    assert [label.decision for label in store.labels("pool-a", "ada")] == ["accept", "skip"]
+    assert store.labels("pool-a")[0].created is not None
+    assert store.undo_label("pool-a", "ada").candidate == 7
+    assert store.undo_label("pool-a", "ada").candidate == 3
+    assert store.undo_label("pool-a", "ada") is None
+    assert [label.annotator for label in store.labels("pool-a")] == ["bob"]
+    assert len(store.labels("pool-b")) == 1
+    with pytest.raises(ValueError, match="decision must be one of"):
+        store.add_label("pool-a", 1, "k1", "mug", "maybe", "ada")
