@@ -1,11 +1,11 @@
 """Expert sets: labelled grasp candidates the evaluator learns from.
 
 An expert set is one Parquet file (``EXPERT_SCHEMA``): per row an object, a grasp pose in
-that object's prepared world frame, a label, who gave it (``annotator``), how
-(``origin``) and when (``labelled``, where known), and the 36 metrics (null where not yet computed). The automatic reference
-protocol below labels exhaustive-mode candidates conservatively; its rows carry
-``origin = "reference-auto"`` and ``annotator = "gmd-reference-protocol"`` and are never to
-be read as human labels.
+that object's prepared world frame, a label, who gave it (``annotator``), how (``origin``)
+and when (``labelled``, where known), and the 36 metrics (null where not yet computed).
+The automatic reference protocol below labels exhaustive-mode candidates conservatively;
+its rows carry ``origin = "reference-auto"`` and ``annotator = "gmd-reference-protocol"``
+and are never to be read as human labels.
 """
 
 from __future__ import annotations

@@ -423,6 +423,45 @@ def _cmd_preview(args) -> int:
     return 0
 
 
+def _export_parser(commands) -> None:
+    export = commands.add_parser(
+        "export",
+        help="write a dataset in the Jacquard or Cornell layout (docs/export.md)",
+        description="Write a dataset's images and grasps in the layout existing training code "
+        "reads: Jacquard (resampled to 1024x1024) or Cornell (640x480).",
+    )
+    export.add_argument("dataset", help="dataset directory or fsspec URL")
+    export.add_argument("out", help="directory to write; must not exist or be empty")
+    export.add_argument("--format", required=True, choices=("jacquard", "cornell"))
+    export.add_argument(
+        "--size",
+        default="default",
+        help="canvas WxH or N (square), or 'native' (default: 1024 Jacquard, 640x480 Cornell)",
+    )
+    export.add_argument(
+        "--keep-empty",
+        action="store_true",
+        help="also write images without a positive grasp (public loaders choke on them)",
+    )
+    export.add_argument("--no-progress", action="store_true", help="no progress bar")
+    export.set_defaults(handler=_cmd_export)
+
+
+def _cmd_export(args) -> int:
+    from gmd.schema.export import export_dataset
+
+    summary = export_dataset(
+        args.dataset,
+        args.format,
+        args.out,
+        args.size,
+        skip_empty=not args.keep_empty,
+        progress=not args.no_progress,
+    )
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="gmd", description="GMD Factory: planar grasp datasets from object meshes."
@@ -430,6 +469,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True)
     _run_parser(commands)
     _preview_parser(commands)
+    _export_parser(commands)
     _bench_parser(commands)
     _queue_parsers(commands)
     _serve_parser(commands)
