@@ -137,7 +137,8 @@ def test_dashboard_follows_a_job_to_the_end(ray_session, server, settings, page)
     finally:
         coordinator.join()
     seen = page.evaluate("window.seen")
-    assert max(seen) == 2 and 1 in seen  # one shard per object: the bar moved twice
+    # From 0 to both objects, never backwards (the two shards may land in one refresh).
+    assert seen and seen[-1] == 2 and seen == sorted(seen)
     assert float(bar.get_attribute("value")) == 2
     row = page.locator(f"#job-{job['id']}")
     assert row.locator(".count").text_content() == "2 / 2"
