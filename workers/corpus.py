@@ -7,11 +7,10 @@ so a fresh install runs without downloading anything.
 from __future__ import annotations
 
 import json
-import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 
-from gmd.workers.meshes import CORPUS_SUFFIXES
+from gmd.workers.meshes import CORPUS_SUFFIXES, MeshRejected, parse_urdf
 
 # Objects of pybullet_data used by `gmd run --demo`, relative to pybullet_data's folder:
 # ten of the random_urdfs blobs and five single objects of everyday shapes.
@@ -37,9 +36,9 @@ class CorpusEntry:
 
 def _urdf_meshes(urdf: Path) -> set[Path]:
     try:
-        root = ET.parse(urdf).getroot()
-    except ET.ParseError:
-        return set()
+        root = parse_urdf(urdf)
+    except MeshRejected:
+        return set()  # the URDF fails as an object, with its reason, when it is loaded
     found = set()
     for mesh in root.iter("mesh"):
         if mesh.get("filename") and "://" not in mesh.get("filename"):

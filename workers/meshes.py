@@ -7,7 +7,8 @@ records it for that object and goes on with the others.
 from __future__ import annotations
 
 import hashlib
-import xml.etree.ElementTree as ET
+import re
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +27,40 @@ class LoadLimits:
     max_faces: int = 300_000
     min_extent: float = 1e-3
     max_extent: float = 2.0  # metres: larger than the table is not a graspable object
+    max_file_bytes: int = 256 * 1024 * 1024  # refused before it is parsed
+    # Loading and preparing one object runs in a sandbox process with these limits.
+    sandbox_seconds: float = 300.0
+    sandbox_memory_bytes: int = 4 * 1024**3
+
+
+def parse_urdf(path: Path):
+    """The URDF's XML root. DOCTYPEs, entities and external references are refused: a URDF
+    needs none, and entities could read other files or expand without bound."""
+    import defusedxml.ElementTree as SafeET
+    from defusedxml import DefusedXmlException
+
+    try:
+        return SafeET.parse(path, forbid_dtd=True).getroot()
+    except DefusedXmlException as error:
+        raise MeshRejected(
+            f"URDF declares a DOCTYPE or entity ({type(error).__name__}); refused"
+        ) from None
+    except SafeET.ParseError as error:
+        raise MeshRejected(f"URDF is not valid XML: {error}") from None
+
+
+def _declared_faces(path: Path) -> int | None:
+    """Face count a binary STL or a PLY declares in its header, read before parsing, so a
+    huge mesh is refused without loading it."""
+    suffix = path.suffix.lower()
+    with open(path, "rb") as handle:
+        head = handle.read(4096)
+    if suffix == ".stl" and not head[:5].lower() == b"solid" and len(head) >= 84:
+        return struct.unpack("<I", head[80:84])[0]
+    if suffix == ".ply":
+        found = re.search(rb"element\s+face\s+(\d+)", head)
+        return int(found.group(1)) if found else None
+    return None
 
 
 @dataclass
@@ -44,10 +79,7 @@ def content_hash(path: Path, scale: np.ndarray) -> str:
 
 def _urdf_mesh(path: Path) -> tuple[Path, np.ndarray]:
     """The first link's visual (else collision) mesh of a URDF and its scale."""
-    try:
-        root = ET.parse(path).getroot()
-    except ET.ParseError as error:
-        raise MeshRejected(f"URDF is not valid XML: {error}") from None
+    root = parse_urdf(path)
     for tag in ("visual", "collision"):
         for element in root.iter(tag):
             mesh = element.find("geometry/mesh")
@@ -90,10 +122,20 @@ def load_mesh(path: str | Path, limits: LoadLimits = LoadLimits()) -> LoadedMesh
             raise MeshRejected(f"URDF mesh file not found: {mesh_path.name}")
     if mesh_path.suffix.lower() not in MESH_SUFFIXES:
         raise MeshRejected(f"unsupported mesh format {mesh_path.suffix!r}")
-    if mesh_path.stat().st_size == 0:
+    size = mesh_path.stat().st_size
+    if size == 0:
         raise MeshRejected("mesh file is empty")
+    if size > limits.max_file_bytes:
+        raise MeshRejected(f"mesh file is {size} bytes, more than {limits.max_file_bytes}")
+    declared = _declared_faces(mesh_path)
+    if declared is not None and declared > limits.max_faces:
+        raise MeshRejected(f"mesh declares {declared} faces, more than {limits.max_faces}")
     try:
+        # trimesh's resolver keeps referenced files (materials, glTF buffers) inside the
+        # mesh's folder; anything pointing elsewhere fails to load.
         loaded = trimesh.load(mesh_path, force="mesh", process=False, skip_materials=True)
+    except MemoryError:
+        raise  # the sandbox's memory limit: reported as such, not as a parse error
     except Exception as error:  # trimesh raises many types for corrupt files
         raise MeshRejected(f"cannot parse mesh: {type(error).__name__}: {error}"[:300]) from None
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:

@@ -36,6 +36,7 @@ from gmd.workers.physics import TrialParams
 from gmd.workers.preparation import PrepareParams, prepare_object
 from gmd.workers.rendering import CameraParams, renderer_for, sample_cameras
 from gmd.workers.sampling import Candidates, SamplingParams, sample_candidates
+from gmd.workers.sandbox import SandboxLimits, run_sandboxed
 
 PROVISIONAL = "provisional"
 DEFAULT_EVALUATOR = "default"
@@ -167,10 +168,23 @@ def object_metrics(
     return ObjectMetrics(prepared, sampled, candidates, sampled_id, MetricStore(context, contacts))
 
 
+def load_and_prepare(path: str, params: JobParams, cache_dir: Path | None):
+    """Load a corpus file and prepare its object: the content hash and the PreparedObject."""
+    loaded = load_mesh(path, params.limits)
+    return loaded.content_hash, prepare_object(loaded, params.gripper, params.prepare, cache_dir)
+
+
 def _prepare(entry: CorpusEntry, params: JobParams, cache_dir: Path | None, row: dict[str, Any]):
-    loaded = load_mesh(entry.path, params.limits)
-    row["content_hash"] = loaded.content_hash
-    prepared = prepare_object(loaded, params.gripper, params.prepare, cache_dir)
+    # Parsing and the native preparation steps see the stranger's file: in a sandbox.
+    limits = SandboxLimits(params.limits.sandbox_seconds, params.limits.sandbox_memory_bytes)
+    row["content_hash"], prepared = run_sandboxed(
+        load_and_prepare,
+        entry.path,
+        params,
+        cache_dir,
+        step="loading and preparing the mesh",
+        limits=limits,
+    )
     row.update(scale=prepared.scale, pose=prepared.pose.ravel().tolist(), mass=prepared.mass)
     return prepared
 
