@@ -238,14 +238,23 @@ class CandidateViews:
         )
 
     def _prepared(self, pool: CandidatePool, row: dict, params):
-        from gmd.workers.meshes import load_mesh
-        from gmd.workers.preparation import prepare_object
+        from gmd.workers.pipeline import load_and_prepare
+        from gmd.workers.sandbox import SandboxLimits, run_sandboxed
 
         key = (pool.content_hash, row["object_id"])
         if key not in self._objects:
             entry = self._entry(pool, row)
-            loaded = load_mesh(entry.path, params.limits)
-            self._objects[key] = prepare_object(loaded, params.gripper, params.prepare)
+            limits = SandboxLimits(
+                params.limits.sandbox_seconds, params.limits.sandbox_memory_bytes
+            )
+            _, self._objects[key] = run_sandboxed(
+                load_and_prepare,
+                entry.path,
+                params,
+                None,
+                step="preparing the object",
+                limits=limits,
+            )
             while len(self._objects) > self.cached_objects:
                 self._objects.popitem(last=False)
         self._objects.move_to_end(key)
