@@ -193,6 +193,48 @@ def commit_shard(
     return True
 
 
+def verify_shard(root: str | os.PathLike, shard_id: str) -> list[str]:
+    """What is wrong with a committed shard's files against its manifest checksums; empty
+    when it is whole. A truncated, altered, missing or extra file is reported."""
+    root = Path(root)
+    entry = read_manifest(root)["shards"].get(shard_id)
+    if entry is None:
+        return [f"shard {shard_id} is not committed"]
+    shard_dir = root / SHARDS / shard_id
+    problems = []
+    for name, expected in entry["sha256"].items():
+        path = shard_dir / name
+        if not path.exists():
+            problems.append(f"{name} is missing")
+            continue
+        found = sha256_tree(path) if path.is_dir() else sha256_file(path)
+        if found != expected:
+            problems.append(f"{name} does not match its sha256 in the manifest")
+    extra = sorted(p.name for p in shard_dir.iterdir() if p.name not in entry["sha256"])
+    problems += [f"{name} is not part of the shard" for name in extra]
+    return problems
+
+
+def withdraw_shard(root: str | os.PathLike, shard_id: str) -> dict[str, Any] | None:
+    """Take a committed shard out of the dataset so it can be written again: its manifest
+    entry goes first (readers stop seeing it), then its directory. Returns the removed
+    entry, or None when the shard was not committed."""
+    root = Path(root)
+    with _manifest_lock(root):
+        manifest = read_manifest(root)
+        entry = manifest["shards"].pop(shard_id, None)
+        if entry is None:
+            return None
+        _atomic_write_json(root / MANIFEST, manifest)
+        final = root / SHARDS / shard_id
+        if final.exists():
+            # A temporary name first, so a crash here leaves what remove_stale_temps clears.
+            doomed = final.with_name(f"{TEMP_PREFIX}withdrawn-{shard_id}-{uuid.uuid4().hex[:8]}")
+            os.rename(final, doomed)
+            shutil.rmtree(doomed, ignore_errors=True)
+    return entry
+
+
 def remove_stale_temps(root: str | os.PathLike) -> int:
     """Delete temporary shard directories left by crashed attempts; returns how many."""
     shards = Path(root) / SHARDS

@@ -390,13 +390,70 @@ async def download_shard_file(
     return FileResponse(target, headers={"X-Checksum-Sha256": digest})
 
 
+@shards.post(
+    "/{job_id}/shards/{shard_id}/requeue",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=JobPublic,
+    dependencies=[Depends(require_token)],
+    responses={401: {"model": Message}, 404: {"model": Message}},
+)
+async def requeue_shard(
+    job_id: str, shard_id: str, store: Annotated[JobStore, Depends(job_store)]
+) -> JobPublic:
+    """Withdraw a shard from the dataset and queue it to be written again (after a failed
+    checksum check); a finished job is queued again for a coordinator."""
+    return await asyncio.to_thread(_requeue, store, job_id, shard_id)
+
+
+def _requeue(store: JobStore, job_id: str, shard_id: str) -> JobPublic:
+    from gmd.schema.writer import withdraw_shard
+
+    root = _dataset_dir(store, job_id)
+    if shard_id not in {shard.shard_id for shard in store.shards(job_id)}:
+        raise HTTPException(404, f"job {job_id} has no shard {shard_id}")
+    # The manifest first: were we to stop between the two, the shard is unlisted (never
+    # served) and a second call finishes the job; the other order could re-admit it.
+    withdraw_shard(root, shard_id)
+    store.requeue_shard(job_id, shard_id)
+    return _public(store, store.job(job_id))
+
+
 def _committed_shard(store: JobStore, job_id: str, shard_id: str) -> Path:
     root = _dataset_dir(store, job_id)
     manifest = root / "manifest.json"
     committed = json.loads(manifest.read_text())["shards"] if manifest.is_file() else {}
     if shard_id not in committed:
         raise HTTPException(404, f"shard {shard_id} of job {job_id} is not committed")
-    return (root / "shards" / shard_id).resolve()
+    shard = (root / "shards" / shard_id).resolve()
+    problems = _shard_problems(root, shard_id, shard)
+    if problems:
+        raise HTTPException(
+            409,
+            f"shard {shard_id} of job {job_id} failed its checksum check ({'; '.join(problems)}); "
+            f"it is not served. Re-queue it: POST /v1/jobs/{job_id}/shards/{shard_id}/requeue",
+        )
+    return shard
+
+
+_verified: dict[tuple, list[str]] = {}
+
+
+def _shard_problems(root: Path, shard_id: str, shard: Path) -> list[str]:
+    """The shard checked against its manifest checksums, again only when a file changed
+    (size or modification time), so serving stays cheap."""
+    from gmd.schema.writer import verify_shard
+
+    files = sorted(shard.rglob("*")) if shard.is_dir() else []
+    signature = (
+        str(shard),
+        (root / "manifest.json").stat().st_mtime_ns,
+        tuple((str(p), p.stat().st_size, p.stat().st_mtime_ns) for p in files if p.is_file()),
+    )
+    if signature not in _verified:
+        if len(_verified) > 4096:
+            _verified.clear()
+        _verified[signature] = verify_shard(root, shard_id)
+    return _verified[signature]
 
 
 def _file_list(shard: Path) -> list[dict[str, Any]]:

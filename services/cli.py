@@ -447,6 +447,36 @@ def _export_parser(commands) -> None:
     export.set_defaults(handler=_cmd_export)
 
 
+def _verify_parser(commands) -> None:
+    verify = commands.add_parser(
+        "verify",
+        help="check every committed shard against its manifest checksums",
+        description="Check each committed shard's files against the sha256 in the manifest. "
+        "With --withdraw, damaged shards leave the dataset; running the same `gmd run` again "
+        "writes them anew (for a served job: POST /v1/jobs/ID/shards/SHARD/requeue).",
+    )
+    verify.add_argument("dataset", help="local dataset directory")
+    verify.add_argument("--withdraw", action="store_true", help="take damaged shards out")
+    verify.set_defaults(handler=_cmd_verify)
+
+
+def _cmd_verify(args) -> int:
+    from gmd.schema.writer import read_manifest, verify_shard, withdraw_shard
+
+    root = Path(args.dataset)
+    if not (root / "manifest.json").is_file():
+        raise FileNotFoundError(f"no GMD dataset at {root}: manifest.json is missing")
+    shards = sorted(read_manifest(root)["shards"])
+    damaged = {sid: problems for sid in shards if (problems := verify_shard(root, sid))}
+    if args.withdraw:
+        for shard_id in damaged:
+            withdraw_shard(root, shard_id)
+    summary = {"dataset": str(root.resolve()), "shards": len(shards), "damaged": damaged}
+    summary["withdrawn"] = sorted(damaged) if args.withdraw else []
+    print(json.dumps(summary, indent=2))
+    return 1 if damaged else 0
+
+
 def _cmd_export(args) -> int:
     from gmd.schema.export import export_dataset
 
@@ -470,6 +500,7 @@ def build_parser() -> argparse.ArgumentParser:
     _run_parser(commands)
     _preview_parser(commands)
     _export_parser(commands)
+    _verify_parser(commands)
     _bench_parser(commands)
     _queue_parsers(commands)
     _serve_parser(commands)

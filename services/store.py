@@ -310,6 +310,27 @@ class JobStore:
             shard.state, shard.finished, shard.error = "failed", _now(), error
             _event(s, job_id, "shard_failed", {"shard_id": shard_id, "error": error})
 
+    def requeue_shard(self, job_id: str, shard_id: str) -> Job | None:
+        """Send a committed shard back to pending (its files were found damaged): its counts
+        leave the job, and a finished job is queued again so a coordinator redoes it.
+        Returns the job, or None when there is no such shard."""
+        with self.session() as s, s.begin():
+            shard = s.get(Shard, (job_id, shard_id))
+            if shard is None:
+                return None
+            job = s.get(Job, job_id)
+            if shard.state == "committed" and shard.counts:
+                job.objects_done -= shard.counts.get("objects", 0)
+                job.objects_failed -= shard.counts.get("failed", 0)
+                job.grasps -= shard.counts.get("grasps", 0)
+                job.positives -= shard.counts.get("positives", 0)
+            shard.state, shard.counts, shard.finished, shard.error = "pending", None, None, None
+            if job.state in FINISHED:
+                job.state, job.finished, job.coordinator = "queued", None, None
+                job.cancel_requested = False
+            _event(s, job_id, "shard_requeued", {"shard_id": shard_id, "state": job.state})
+            return job
+
     def failed_objects(self, job_id: str) -> list[ObjectRow]:
         with self.session() as s:
             query = select(ObjectRow).where(
