@@ -16,14 +16,15 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Request, status
+from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Query, Request, status
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, Field
+from pydantic import AfterValidator, BaseModel, Field
 
 from gmd.services.auth import require_token
 from gmd.services.labelling import CandidateViews
+from gmd.services.ratelimit import RateLimitMiddleware
 from gmd.services.settings import Settings, get_settings
 from gmd.services.store import FINISHED, JobStore
 from gmd.services.web import WEB_DIR, labelling, pages, previews
@@ -34,17 +35,30 @@ EVENT_POLL_SECONDS = 0.5
 # -- schemas ----------------------------------------------------------------------------------
 
 
+def _no_nul(value: str) -> str:
+    # A NUL cannot be part of a file name; refused here, it never reaches the file system.
+    if "\x00" in value:
+        raise ValueError("must not contain a NUL character")
+    return value
+
+
+# Text that may become part of a path: corpus names, object ids, evaluator paths.
+PathText = Annotated[str, AfterValidator(_no_nul)]
+
+
 class JobCreate(BaseModel):
-    corpus: str = Field(description="'demo', or a corpus directory under the server's data root")
+    corpus: PathText = Field(
+        description="'demo', or a corpus directory under the server's data root"
+    )
     limit: int | None = Field(default=None, ge=1, description="only the first N objects")
     grid_step: float = Field(default=0.005, gt=0, le=0.1, description="m between centres")
     angles: int = Field(default=20, ge=1, le=180)
     views: int = Field(default=5, ge=1, le=50)
     image_size: int = Field(default=600, ge=32, le=2048)
     shard_size: int = Field(default=4, ge=1, le=1000)
-    gripper: str = "default"
-    evaluator: str = Field(default="default", description="'default', 'provisional' or a path")
-    seed: int = 0
+    gripper: PathText = "default"
+    evaluator: PathText = Field(default="default", description="'default', 'provisional' or a path")
+    seed: int = Field(default=0, ge=0, le=2**32 - 1)
 
 
 class JobError(BaseModel):
@@ -97,8 +111,8 @@ class Grasp(BaseModel):
 
 
 class GraspsEvaluate(BaseModel):
-    corpus: str = Field(description="'demo', or a corpus under the data root (e.g. an upload)")
-    object_id: str = Field(description="the object within the corpus, as in objects.parquet")
+    corpus: PathText = Field(description="'demo', or a corpus under the data root (e.g. an upload)")
+    object_id: PathText = Field(description="the object within the corpus, as in objects.parquet")
     grasps: list[Grasp] = Field(description="grasps in the prepared object's world frame")
 
 
@@ -127,6 +141,13 @@ class CorpusPublic(BaseModel):
 
 
 # -- dependencies -----------------------------------------------------------------------------
+
+
+def reject_nul(request: Request) -> None:
+    """Path and query values become file names and database keys: no NUL characters."""
+    values = [*request.path_params.values(), *request.query_params.values()]
+    if any("\x00" in str(value) for value in values):
+        raise HTTPException(400, "path and query values must not contain a NUL character")
 
 
 def job_store(request: Request) -> JobStore:
@@ -287,11 +308,12 @@ def _create_job(body: JobCreate, store: JobStore, settings: Settings) -> JobPubl
 
 @jobs.get("", response_model=JobsPublic)
 async def list_jobs(
-    store: Annotated[JobStore, Depends(job_store)], limit: int = 100, offset: int = 0
+    store: Annotated[JobStore, Depends(job_store)],
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    # Bounded so that the database's 64-bit integers hold it.
+    offset: Annotated[int, Query(ge=0, le=2**31)] = 0,
 ) -> JobsPublic:
     """Jobs, newest first."""
-    if not 1 <= limit <= 1000 or offset < 0:
-        raise HTTPException(400, "limit must be 1..1000 and offset >= 0")
     rows = await asyncio.to_thread(store.jobs, limit, offset)
     data = [_public(store, job) for job in rows]
     return JobsPublic(data=data, count=len(data))
@@ -620,7 +642,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     if settings is not None:
         app.dependency_overrides[get_settings] = lambda: settings
-    v1 = APIRouter(prefix="/v1")
+    api_settings = (settings or get_settings()).api
+    app.add_middleware(
+        RateLimitMiddleware, rate=api_settings.rate_limit, write_rate=api_settings.write_rate_limit
+    )
+    v1 = APIRouter(prefix="/v1", dependencies=[Depends(reject_nul)])
     for router in (jobs, shards, previews, corpora, evaluator, labelling):
         v1.include_router(router)
     app.include_router(v1)

@@ -11,7 +11,7 @@ import os
 from functools import lru_cache
 from pathlib import Path
 
-from pydantic import BaseModel, Field, model_validator
+from pydantic import BaseModel, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -19,6 +19,17 @@ class ApiSettings(BaseModel):
     token: str | None = None  # bearer token for mutating calls; required unless dev_mode
     dev_mode: bool = False  # no token needed: local experiments only
     max_upload_bytes: int = 512 * 1024 * 1024
+    # Per client address and API process; beyond them requests get 429 with Retry-After.
+    rate_limit: str = "1200/minute"  # every /v1 request
+    write_rate_limit: str = "300/minute"  # mutating /v1 requests (POST)
+
+    @field_validator("rate_limit", "write_rate_limit")
+    @classmethod
+    def _rate(cls, value: str) -> str:
+        from gmd.services.ratelimit import parse_rate
+
+        parse_rate(value)
+        return value
 
 
 class Settings(BaseSettings):

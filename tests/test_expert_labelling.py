@@ -33,7 +33,8 @@ def settings(tmp_path):
     return Settings(
         database_url=sqlite_url(tmp_path / "jobs.db"),
         data_root=tmp_path / "data",
-        api=ApiSettings(token=TOKEN),
+        # The export test labels 362 candidates at once, more than a person would.
+        api=ApiSettings(token=TOKEN, write_rate_limit="1000/minute"),
     )
 
 
