@@ -625,6 +625,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.store = store
         app.state.physics_lock = asyncio.Lock()
         app.state.evaluator = await asyncio.to_thread(Evaluator.load, default_evaluator_path())
+        from gmd.services.uploads import remove_stale_uploads
+
+        # What a crashed API process left half-written is removed, never used.
+        await asyncio.to_thread(remove_stale_uploads, active.data_root.resolve())
         app.state.labelling_orders = {}
         app.state.candidate_views = CandidateViews(active.data_root)
         yield

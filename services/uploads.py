@@ -3,10 +3,12 @@ folder and no links."""
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import stat
 import tarfile
+import time
 import uuid
 import zipfile
 from pathlib import Path, PurePosixPath
@@ -14,6 +16,7 @@ from pathlib import Path, PurePosixPath
 # An archive may unpack to at most this many times its own size (archive bombs).
 MAX_EXPANSION = 50
 MAX_MEMBERS = 100_000
+TEMP_PREFIX = ".tmp-"
 
 
 class UploadRejected(ValueError):
@@ -43,7 +46,9 @@ def unpack(archive: Path, corpora: Path, max_bytes: int) -> tuple[str, int, int]
         many members, or more than ``MAX_EXPANSION`` times the archive's size unpacked
     """
     corpus_id = uuid.uuid4().hex
-    target = corpora / corpus_id
+    # Unpacked under a temporary name and renamed when whole: a crash mid-way leaves no
+    # partial corpus, only a temporary folder that remove_stale_uploads clears.
+    target = corpora / f"{TEMP_PREFIX}{corpus_id}"
     budget = min(max_bytes * MAX_EXPANSION, archive.stat().st_size * MAX_EXPANSION + 1)
     target.mkdir(parents=True)
     try:
@@ -58,7 +63,31 @@ def unpack(archive: Path, corpora: Path, max_bytes: int) -> tuple[str, int, int]
     except BaseException:
         shutil.rmtree(target, ignore_errors=True)
         raise
+    os.rename(target, corpora / corpus_id)
     return corpus_id, files, size
+
+
+def remove_stale_uploads(root: Path, older_than: float = 3600.0) -> int:
+    """Delete upload bodies and unpacking folders left by a crashed API; returns how many.
+
+    Only those untouched for ``older_than`` seconds: another API replica sharing the data
+    root may be writing the fresh ones.
+    """
+    stale = [*(root / "uploads").glob("*.part"), *(root / "corpora").glob(f"{TEMP_PREFIX}*")]
+    now = time.time()
+    removed = 0
+    for path in stale:
+        try:
+            if now - path.stat().st_mtime < older_than:
+                continue
+        except FileNotFoundError:
+            continue
+        if path.is_dir():
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            path.unlink(missing_ok=True)
+        removed += 1
+    return removed
 
 
 def _check_listing(members: list[tuple[str, bool, int]], budget: int) -> None:

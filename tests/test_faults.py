@@ -1,5 +1,7 @@
-"""The factory survives a lost worker node and a killed coordinator."""
+"""Nothing is lost and nothing repeated when Ray workers and nodes die, or when the
+coordinator or the API is killed."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -21,58 +23,109 @@ PARAMS = JobParams(
     evaluator="provisional",
 )
 
-NODE_LOSS = textwrap.dedent(
+CHAOS = textwrap.dedent(
     """
-    import json, sys, threading, time
+    import json, random, sys, threading, time
+    from collections import Counter
     from pathlib import Path
-    import ray
+    import psutil, ray
     from ray.cluster_utils import Cluster
     from gmd.schema.writer import read_manifest
     from gmd.services.coordinator import run_job
+    from gmd.services.store import JobStore
     from gmd.workers.corpus import demo_corpus
     from gmd.workers.pipeline import JobParams
 
-    out = Path(sys.argv[1])
-    params = JobParams.from_dict(json.loads(sys.argv[2]))
+    root, params = Path(sys.argv[1]), JobParams.from_dict(json.loads(sys.argv[2]))
+    kills, removals, seed = int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
+    rng = random.Random(seed)
+    entries = demo_corpus()[:8]
     cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 0})
-    workers = [cluster.add_node(num_cpus=1) for _ in range(2)]
+    nodes = [cluster.add_node(num_cpus=1) for _ in range(2)]
     ray.init(address=cluster.address, log_to_driver=False)
-    result = {}
-    job = threading.Thread(target=lambda: result.update(
-        progress=run_job(demo_corpus()[:6], out, params)))
-    job.start()
-    while not (out / "manifest.json").exists() or not read_manifest(out)["shards"]:
-        time.sleep(0.2)
-    cluster.remove_node(workers[0], allow_graceful=False)  # a node dies mid-job
-    cluster.add_node(num_cpus=1)
-    job.join()
+    store = JobStore(f"sqlite:///{root / 'jobs.db'}")
+    store.migrate()
+
+    def job(out):
+        job_id = store.create_job("demo", str(out), {}, len(entries)).id
+        progress = run_job(entries, out, params, store=store, job_id=job_id)
+        return job_id, progress
+
+    _, _ = job(root / "calm")  # the same job with nothing going wrong
+    result, done = {}, threading.Event()
+    runner = threading.Thread(target=lambda: (result.update(zip(("job_id", "progress"),
+                              job(root / "chaos"))), done.set()))
+    runner.start()
+    blows = ["kill"] * kills + ["remove"] * removals
+    rng.shuffle(blows)
+    landed = []
+    for blow in blows:
+        deadline = time.monotonic() + rng.uniform(0.3, 2.0)
+        while time.monotonic() < deadline and not done.is_set():
+            time.sleep(0.05)
+        if blow == "kill":  # a worker process in the middle of a shard task, SIGKILL
+            while not done.is_set():
+                busy = [p for p in psutil.process_iter(["cmdline"])
+                        if (p.info["cmdline"] or [""])[0].startswith("ray::process_shard")]
+                if busy:
+                    rng.choice(busy).kill()
+                    landed.append("kill")
+                    break
+                time.sleep(0.05)
+        elif not done.is_set():  # a whole node, ungracefully, and a fresh one instead
+            victim = nodes.pop(rng.randrange(len(nodes)))
+            cluster.remove_node(victim, allow_graceful=False)
+            nodes.append(cluster.add_node(num_cpus=1))
+            landed.append("remove")
+    runner.join()
     progress = result["progress"]
-    print("RESULT", json.dumps({"committed": progress.shards_committed,
-                      "failed": progress.shards_failed,
-                      "shards": sorted(read_manifest(out)["shards"]),
-                      "temps": [p.name for p in (out / "shards").iterdir()
-                                if p.name.startswith(".")]}), flush=True)
+    commits = Counter(e.data["shard_id"] for e in store.events(result["job_id"], limit=10000)
+                      if e.kind == "shard")
+    print("RESULT", json.dumps({
+        "landed": landed,
+        "committed": progress.shards_committed,
+        "failed": progress.shards_failed,
+        "commits": commits,
+        "calm": {k: {c: v[c] for c in ("grasps", "positives", "objects")}
+                 for k, v in read_manifest(root / "calm")["shards"].items()},
+        "chaos": {k: {c: v[c] for c in ("grasps", "positives", "objects")}
+                  for k, v in read_manifest(root / "chaos")["shards"].items()},
+        "temps": [p.name for p in (root / "chaos" / "shards").iterdir()
+                  if p.name.startswith(".")]}), flush=True)
     ray.shutdown()
     cluster.shutdown()
     """
 )
+CHAOS_PARAMS = dataclasses.replace(PARAMS, sampling=SamplingParams(grid_step=0.012, n_angles=8))
 
 
-def test_a_job_completes_when_a_worker_node_is_removed(tmp_path):
-    out = tmp_path / "dataset"
+def test_worker_kills_and_node_removals_lose_and_repeat_nothing(tmp_path):
+    kills, removals = 3, 2
     run = subprocess.run(
-        [sys.executable, "-c", NODE_LOSS, str(out), json.dumps(PARAMS.to_dict())],
+        [
+            sys.executable,
+            "-c",
+            CHAOS,
+            str(tmp_path),
+            json.dumps(CHAOS_PARAMS.to_dict()),
+            str(kills),
+            str(removals),
+            "7",
+        ],
         capture_output=True,
         text=True,
-        timeout=600,
+        timeout=900,
         env={**os.environ, "RAY_AUTH_MODE": "disabled"},
     )
     assert run.returncode == 0, run.stderr[-3000:]
     line = next(x for x in run.stdout.splitlines() if x.startswith("RESULT "))
     result = json.loads(line.removeprefix("RESULT "))
-    assert result["failed"] == []
-    assert result["shards"] == [f"shard-{i:05d}" for i in range(6)]
-    assert result["committed"] == 6  # each shard exactly once
+    # Every blow landed while the job ran.
+    assert sorted(result["landed"]) == ["kill"] * kills + ["remove"] * removals
+    shards = [f"shard-{i:05d}" for i in range(8)]
+    assert result["failed"] == [] and result["committed"] == 8
+    assert result["commits"] == {shard: 1 for shard in shards}  # each exactly once
+    assert result["chaos"] == result["calm"]  # nothing lost: the same grasps as a calm run
     assert result["temps"] == []
 
 

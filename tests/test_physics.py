@@ -56,3 +56,28 @@ def test_trials_are_deterministic_and_independent_of_order(box_world):
     backward = world.run_trials(centers[::-1], phis[::-1])
     for name in TRIAL_METRICS:
         np.testing.assert_array_equal(forward[name], backward[name][::-1], err_msg=name)
+
+
+def test_an_objects_labels_do_not_depend_on_what_the_worker_did_before(private_cache):
+    # A retried shard runs in another worker, whose world has simulated other objects.
+    # Found by the chaos test: PyBullet's body ids and cached contacts used to change
+    # outcomes (demo object 004 gave 19 positives alone, 16 after objects 000 and 001).
+    # Every object now starts from a world built afresh.
+    from gmd.workers.corpus import demo_corpus
+    from gmd.workers.pipeline import JobParams, process_object
+    from gmd.workers.rendering import CameraParams
+    from gmd.workers.sampling import SamplingParams
+
+    params = JobParams(
+        sampling=SamplingParams(grid_step=0.012, n_angles=8),
+        camera=CameraParams(n_views=1, width=64, height=64),
+        evaluator="provisional",
+    )
+    demo = demo_corpus()
+    alone = process_object(demo[4], params, private_cache)
+    for other in (demo[0], demo[1]):
+        process_object(other, params, private_cache)
+    later = process_object(demo[4], params, private_cache)
+    assert alone.row["n_positive"] > 0
+    for name in ("label", "sim_success", "final_width", "lift_slip"):
+        np.testing.assert_array_equal(alone.grasps[name], later.grasps[name], err_msg=name)

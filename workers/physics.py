@@ -78,6 +78,17 @@ class PhysicsWorld:
         self.p = p
         self.gripper = gripper
         self.client = p.connect(p.DIRECT)
+        self._build()
+
+    def _build(self) -> None:
+        """An empty world with the table and the hand, the same whatever ran before.
+
+        PyBullet's outcomes depend on body ids and on what the world held before (the
+        order of contact pairs, cached contacts), so every object starts from a world built
+        afresh: a shard retried in another worker gives the same grasps.
+        """
+        p, gripper = self.p, self.gripper
+        p.resetSimulation(physicsClientId=self.client)
         p.setGravity(0, 0, -9.81, physicsClientId=self.client)
         p.setTimeStep(TIME_STEP, physicsClientId=self.client)
         p.setPhysicsEngineParameter(deterministicOverlappingPairs=1, physicsClientId=self.client)
@@ -177,8 +188,7 @@ class PhysicsWorld:
         -------
         rest : (4, 4) float64, pose of the same frame after settling
         """
-        self.remove_object()
-        self._park_hand()
+        self._fresh_world()
         body = self._create_body(collision_path, mass, pose)
         p, c = self.p, self.client
         for _ in range(int(seconds / TIME_STEP)):
@@ -189,12 +199,15 @@ class PhysicsWorld:
 
     def load_object(self, collision_path: str, mass: float, pose: np.ndarray):
         """Place the object at ``pose`` (its collision frame) and save the state for trials."""
-        self.remove_object()
-        self._park_hand()
+        self._fresh_world()
         self.object = self._create_body(collision_path, mass, pose)
         self.object_mass = mass
         self.loaded = (collision_path, mass, np.asarray(pose, np.float64).tobytes())
         self.state = self.p.saveState(physicsClientId=self.client)
+
+    def _fresh_world(self) -> None:
+        self.object = self.state = None  # resetSimulation drops bodies and saved states
+        self._build()
 
     def holds(self, collision_path: str, mass: float, pose: np.ndarray) -> bool:
         """Whether ``load_object`` was last called with these arguments."""
