@@ -2,13 +2,22 @@
 coordinator or the API is killed."""
 
 import dataclasses
+import http.client
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
+import tempfile
 import textwrap
 import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gmd.services.coordinator import submit_job
 from gmd.services.store import JobStore, sqlite_url
@@ -171,50 +180,153 @@ def _kill_tree(pid: int) -> None:
             pass
 
 
-def test_a_killed_coordinator_resumes_its_job_without_losing_or_repeating_shards(tmp_path):
-    url = sqlite_url(tmp_path / "jobs.db")
+COORDINATOR = [sys.executable, "-m", "gmd.services.cli", "coordinator", "--workers", "1"]
+ENV = {**os.environ, "RAY_AUTH_MODE": "disabled"}
+N_SHARDS = 6
+
+
+def _queue(root):
+    url = sqlite_url(root / "jobs.db")
     store = JobStore(url)
     store.migrate()
-    job_id = submit_job(store, "demo", str(tmp_path / "dataset"), PARAMS, limit=6)
-    env = {**os.environ, "RAY_AUTH_MODE": "disabled"}
-    command = [
-        sys.executable,
-        "-m",
-        "gmd.services.cli",
-        "coordinator",
-        "--db",
-        url,
-        "--workers",
-        "1",
-        "--poll",
-        "0.2",
-    ]
-    first = subprocess.Popen(
-        command,
+    job_id = submit_job(store, "demo", str(root / "dataset"), PARAMS, limit=N_SHARDS)
+    return url, store, job_id
+
+
+def _finish(url):
+    done = subprocess.run(
+        [*COORDINATOR, "--db", url, "--poll", "0.2", "--once"],
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+
+
+@pytest.fixture(scope="module")
+def calm_grasps(tmp_path_factory):
+    """The grasp counts of the job run once without interruption."""
+    url, store, job_id = _queue(tmp_path_factory.mktemp("calm"))
+    _finish(url)
+    return {s.shard_id: s.counts["grasps"] for s in store.shards(job_id)}
+
+
+@settings(max_examples=3, deadline=None, derandomize=True, database=None)
+@given(
+    kills=st.lists(
+        st.tuples(st.integers(0, N_SHARDS - 2), st.floats(0.0, 2.0)), min_size=1, max_size=2
+    )
+)
+def test_coordinator_killed_anywhere_resumes_without_losing_or_redoing_shards(calm_grasps, kills):
+    """Each kill: after ``shards`` committed shards and ``delay`` more seconds, SIGKILL the
+    coordinator and its local Ray; then a new coordinator takes over."""
+    with tempfile.TemporaryDirectory() as folder:
+        url, store, job_id = _queue(Path(folder))
+        kept: dict[str, str] = {}  # shard -> commit time, of shards committed before a kill
+        for shards, delay in kills:
+            coordinator = subprocess.Popen(
+                [*COORDINATOR, "--db", url, "--poll", "0.2"],
+                env=ENV,
+                start_new_session=True,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
+            deadline = time.monotonic() + 300
+            while time.monotonic() < deadline and coordinator.poll() is None:
+                states = [s.state for s in store.shards(job_id)]
+                if states and states.count("committed") >= shards:
+                    break
+                time.sleep(0.1)
+            time.sleep(delay)
+            _kill_tree(coordinator.pid)  # no goodbye: SIGKILL, its Ray with it
+            coordinator.wait()
+            manifest = Path(folder) / "dataset" / "manifest.json"
+            if manifest.exists():
+                kept.update(
+                    {
+                        k: v["committed"]
+                        for k, v in json.loads(manifest.read_text())["shards"].items()
+                    }
+                )
+        _finish(url)
+        job = store.job(job_id)
+        assert job.state == "succeeded"
+        shards = store.shards(job_id)
+        assert [s.state for s in shards] == ["committed"] * N_SHARDS
+        manifest = json.loads((Path(folder) / "dataset" / "manifest.json").read_text())["shards"]
+        # Committed before a kill means never written again.
+        assert {k: manifest[k]["committed"] for k in kept} == kept
+        # Nothing lost, nothing counted twice: the same grasps as the calm run.
+        assert {s.shard_id: s.counts["grasps"] for s in shards} == calm_grasps
+        assert job.grasps == sum(calm_grasps.values()) and job.objects_done == N_SHARDS
+        commits = [
+            e.data["shard_id"] for e in store.events(job_id, limit=10000) if e.kind == "shard"
+        ]
+        assert sorted(commits) == sorted(set(commits))  # each recorded once
+
+
+def _serve(tmp_path, port):
+    env = {
+        **ENV,
+        "GMD_DATABASE_URL": sqlite_url(tmp_path / "jobs.db"),
+        "GMD_DATA_ROOT": str(tmp_path / "data"),
+        "GMD_API__TOKEN": "crash-token",
+    }
+    server = subprocess.Popen(
+        [sys.executable, "-m", "gmd.services.cli", "serve", "--port", str(port)],
         env=env,
         start_new_session=True,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
-    deadline = time.monotonic() + 300
+    deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
-        if any(s.state == "committed" for s in store.shards(job_id)):
-            break
-        time.sleep(0.2)
-    _kill_tree(first.pid)  # the coordinator and its local Ray, no goodbye
-    first.wait()
-    committed_before = {s.shard_id for s in store.shards(job_id) if s.state == "committed"}
-    assert committed_before and store.job(job_id).state == "running"
-    second = subprocess.run(
-        [*command, "--once"], env=env, capture_output=True, text=True, timeout=600
-    )
-    assert second.returncode == 0, second.stderr[-3000:]
-    job = store.job(job_id)
-    assert job.state == "succeeded"
-    shards = store.shards(job_id)
-    assert [s.state for s in shards] == ["committed"] * 6
-    manifest = json.loads((tmp_path / "dataset" / "manifest.json").read_text())
-    assert sorted(manifest["shards"]) == [s.shard_id for s in shards]
-    # Counted once each: the job's totals are the manifest's.
-    assert job.grasps == sum(entry["grasps"] for entry in manifest["shards"].values())
-    assert job.objects_done == 6
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=2):
+                return server
+        except OSError:
+            time.sleep(0.2)
+    raise AssertionError("the API did not come up")
+
+
+def test_a_killed_api_loses_no_job_and_leaves_no_partial_upload(tmp_path):
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    base = f"http://127.0.0.1:{port}"
+    auth = {"Authorization": "Bearer crash-token", "Content-Type": "application/json"}
+    server = _serve(tmp_path, port)
+    body = json.dumps({"corpus": "demo", "limit": 2, "evaluator": "provisional"}).encode()
+    request = urllib.request.Request(f"{base}/v1/jobs", data=body, headers=auth, method="POST")
+    with urllib.request.urlopen(request, timeout=30) as response:
+        job = json.loads(response.read())
+    # An upload in flight: half the declared body sent, then the server is killed.
+    upload = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+    upload.putrequest("POST", "/v1/corpora")
+    upload.putheader("Authorization", "Bearer crash-token")
+    upload.putheader("Content-Length", str(4 << 20))
+    upload.endheaders()
+    upload.send(b"\0" * (2 << 20))
+    parts = tmp_path / "data" / "uploads"
+    deadline = time.monotonic() + 30
+    while not list(parts.glob("*.part")) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert list(parts.glob("*.part")), "the upload had not started writing"
+    _kill_tree(server.pid)
+    server.wait()
+    upload.close()
+    # What the killed process left is old by the time anyone restarts it.
+    for leftover in parts.glob("*.part"):
+        os.utime(leftover, (time.time() - 7200, time.time() - 7200))
+    server = _serve(tmp_path, port)
+    try:
+        with urllib.request.urlopen(f"{base}/v1/jobs/{job['id']}", timeout=30) as response:
+            again = json.loads(response.read())
+        assert (again["id"], again["state"], again["objects_total"]) == (job["id"], "queued", 2)
+        assert not list(parts.glob("*.part"))  # cleared at start
+        corpora = tmp_path / "data" / "corpora"
+        assert not corpora.exists() or not list(corpora.iterdir())  # no partial corpus
+    finally:
+        _kill_tree(server.pid)
+        server.wait()
