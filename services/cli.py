@@ -241,6 +241,29 @@ def _bench_parser(commands) -> None:
     service.add_argument("--objects", type=int, default=6, help="demo objects (default 6)")
     service.add_argument("--seconds", type=float, default=10.0, help="API load duration")
     service.set_defaults(handler=_cmd_bench_service)
+    soak = kinds.add_parser(
+        "soak", help="worker RSS over a long run of objects, and whether it grows"
+    )
+    soak.add_argument("--objects", type=int, default=500, help="objects annotated (500)")
+    soak.add_argument("--warmup", type=int, default=100, help="objects before the trend (100)")
+    soak.add_argument(
+        "--max-growth", type=float, default=10.0, help="MB per 100 objects allowed (10)"
+    )
+    soak.add_argument(
+        "--leak-bytes", type=int, default=0, help="leak this much per object on purpose"
+    )
+    soak.add_argument("--samples", action="store_true", help="print every RSS sample")
+    soak.set_defaults(handler=_cmd_bench_soak)
+
+
+def _cmd_bench_soak(args) -> int:
+    from gmd.services.bench import bench_soak
+
+    report = bench_soak(args.objects, args.warmup, args.max_growth, args.leak_bytes)
+    if not args.samples:
+        report.pop("samples")
+    print(json.dumps(report, indent=2))
+    return 0 if report["flat"] else 1
 
 
 def _cmd_bench_service(args) -> int:
