@@ -1,7 +1,10 @@
 # GMD Factory on one machine or a small cluster: a Ray head, N Ray workers, the coordinator
 # and the REST API, all on one shared volume (/data: corpora, datasets, job store, cache).
 #   docker compose build
-#   GMD_API__TOKEN=... docker compose up --scale ray-worker=4
+#   GMD_API__TOKEN=... RAY_AUTH_TOKEN=... docker compose up --scale ray-worker=4
+# Only the API (8000, bearer token) is published to the network. Ray's ports (GCS 6379,
+# client 10001, dashboard 8265) stay on the compose network, the dashboard also on this
+# host's loopback; every Ray process requires RAY_AUTH_TOKEN (token authentication).
 # then POST jobs to http://localhost:8000/v1/jobs. The one-shot runner of the first release:
 #   CORPUS=/data/corpus docker compose --profile oneshot up gmd-run
 
@@ -14,6 +17,11 @@ x-gmd-image: &gmd-image
     - gmd-data:/data
   # Ray keeps its object store in /dev/shm; Docker's 64 MB default is far too small.
   shm_size: 2gb
+  environment: &ray-auth
+    # Token authentication on every Ray process: without the token nobody can submit
+    # work to the cluster, even from inside the compose network.
+    RAY_AUTH_MODE: token
+    RAY_AUTH_TOKEN: ${RAY_AUTH_TOKEN:?set RAY_AUTH_TOKEN, the shared secret of the Ray cluster}
 
 services:
   ray-head:
@@ -23,7 +31,7 @@ services:
       ray start --head --port=6379 --num-cpus=0 --dashboard-host=0.0.0.0
       --disable-usage-stats --block
     ports:
-      # Ray's dashboard is unauthenticated: publish it on this host only.
+      # The dashboard can run code on the cluster: this host only, and it asks for the token.
       - "127.0.0.1:8265:8265"
     healthcheck:
       test: ["CMD", "ray", "status", "--address=127.0.0.1:6379"]
@@ -43,6 +51,7 @@ services:
     <<: *gmd-image
     command: gmd coordinator
     environment:
+      <<: *ray-auth
       RAY_ADDRESS: ray-head:6379
       GMD_DATABASE_URL: ${GMD_DATABASE_URL:-sqlite:////data/jobs.db}
     depends_on:
@@ -53,6 +62,7 @@ services:
     <<: *gmd-image
     command: gmd serve --host 0.0.0.0 --port 8000
     environment:
+      # No Ray token here: the API never talks to Ray, only to the job store.
       GMD_DATA_ROOT: /data
       GMD_DATABASE_URL: ${GMD_DATABASE_URL:-sqlite:////data/jobs.db}
       GMD_API__TOKEN: ${GMD_API__TOKEN:?set GMD_API__TOKEN, the bearer token of the API}

@@ -15,6 +15,9 @@ spec:
     # Scale down idle workers after 5 minutes; annotation work comes in bursts.
     idleTimeoutSeconds: 300
   headGroupSpec:
+    # Reachable inside the cluster only: never a LoadBalancer or NodePort. Ray's GCS,
+    # client and dashboard ports can run code on every node.
+    serviceType: ClusterIP
     rayStartParams:
       # The head runs no tasks, so a busy head never slows scheduling.
       num-cpus: "0"
@@ -24,6 +27,12 @@ spec:
         containers:
           - name: ray-head
             image: gmd-factory:0.1.0
+            env: &ray-auth
+              # Token authentication on every Ray process (Ray >= 2.52); the token is the
+              # gmd-factory secret's ray-token, shared with the workers and the coordinator.
+              - {name: RAY_AUTH_MODE, value: token}
+              - name: RAY_AUTH_TOKEN
+                valueFrom: {secretKeyRef: {name: gmd-factory, key: ray-token}}
             resources:
               requests: {cpu: "1", memory: 4Gi}
               limits: {cpu: "2", memory: 4Gi}
@@ -47,6 +56,7 @@ spec:
           containers:
             - name: ray-worker
               image: gmd-factory:0.1.0
+              env: *ray-auth
               resources:
                 # One shard task per CPU; a task holds one PyBullet client and one renderer.
                 requests: {cpu: "4", memory: 8Gi}

@@ -10,6 +10,7 @@ type: Opaque
 stringData:
   # Placeholders: replace before applying. The API refuses to start without a token.
   api-token: "CHANGE-ME"
+  ray-token: "CHANGE-ME"  # RAY_AUTH_TOKEN of the Ray head, workers and coordinator
   database-url: "postgresql+psycopg://gmd:CHANGE-ME@gmd-postgres:5432/gmd"
   postgres-password: "CHANGE-ME"
 ---
@@ -85,6 +86,9 @@ spec:
           env:
             # KubeRay names the head's service <cluster>-head-svc; Ray reads RAY_ADDRESS.
             - {name: RAY_ADDRESS, value: "gmd-factory-head-svc:6379"}
+            - {name: RAY_AUTH_MODE, value: token}
+            - name: RAY_AUTH_TOKEN
+              valueFrom: {secretKeyRef: {name: gmd-factory, key: ray-token}}
             - name: GMD_DATABASE_URL
               valueFrom: {secretKeyRef: {name: gmd-factory, key: database-url}}
           resources:
@@ -138,3 +142,22 @@ spec:
   selector: {app: gmd-api}
   ports:
     - {port: 8000, targetPort: http, name: http}
+---
+# Only the cluster's own pods and the coordinator may reach the Ray head's ports, whatever
+# else runs in the namespace: the token is the second lock, this the first.
+apiVersion: networking.k8s.io/v1
+kind: NetworkPolicy
+metadata:
+  name: gmd-ray-head
+spec:
+  podSelector:
+    matchLabels: {ray.io/cluster: gmd-factory, ray.io/node-type: head}
+  policyTypes: [Ingress]
+  ingress:
+    - from:
+        - podSelector: {matchLabels: {ray.io/cluster: gmd-factory}}
+        - podSelector: {matchLabels: {app: gmd-coordinator}}
+      ports:
+        - {port: 6379, protocol: TCP}
+        - {port: 8265, protocol: TCP}
+        - {port: 10001, protocol: TCP}

@@ -106,3 +106,56 @@ def test_compose_and_kubernetes_agree_on_images_ports_and_the_ray_address():
     assert compose["services"]["ray-head"]["ports"] == ["127.0.0.1:8265:8265"]
     # The API needs its token from the environment; no default secret.
     assert ":?" in compose["services"]["api"]["environment"]["GMD_API__TOKEN"]
+
+
+RAY_PORTS = {6379, 8265, 10001}
+
+
+def test_ray_ports_are_never_published_and_every_ray_process_needs_the_token():
+    compose = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+    published = {
+        name: [str(p) for p in service.get("ports", [])]
+        for name, service in compose["services"].items()
+    }
+    # Only the API to the network; the dashboard on loopback; GCS and client nowhere.
+    assert published["api"] == ["8000:8000"]
+    assert published["ray-head"] == ["127.0.0.1:8265:8265"]
+    for name, ports in published.items():
+        for port in ports:
+            host_side = port.rsplit(":", 1)[0]
+            if any(host_side.endswith(str(p)) for p in RAY_PORTS):
+                assert port.startswith("127.0.0.1:"), f"{name} publishes Ray port {port}"
+    for name in ("ray-head", "ray-worker", "coordinator", "gmd-run"):
+        environment = compose["services"][name]["environment"]
+        assert environment["RAY_AUTH_MODE"] == "token", name
+        assert environment["RAY_AUTH_TOKEN"].startswith("${RAY_AUTH_TOKEN:?"), name  # required
+    assert "RAY_AUTH_TOKEN" not in compose["services"]["api"]["environment"]
+
+    cluster = next(
+        d
+        for d in yaml.safe_load_all((ROOT / "deploy" / "raycluster.yaml").read_text())
+        if d["kind"] == "RayCluster"
+    )
+    head = cluster["spec"]["headGroupSpec"]
+    assert head["serviceType"] == "ClusterIP"
+    containers = head["template"]["spec"]["containers"] + [
+        c for g in cluster["spec"]["workerGroupSpecs"] for c in g["template"]["spec"]["containers"]
+    ]
+    services = list(yaml.safe_load_all((ROOT / "deploy" / "services.yaml").read_text()))
+    coordinator = next(d for d in services if d["metadata"]["name"] == "gmd-coordinator")
+    containers += coordinator["spec"]["template"]["spec"]["containers"]
+    for container in containers:
+        env = {e["name"]: e for e in container["env"]}
+        assert env["RAY_AUTH_MODE"]["value"] == "token", container["name"]
+        secret = env["RAY_AUTH_TOKEN"]["valueFrom"]["secretKeyRef"]
+        assert secret == {"name": "gmd-factory", "key": "ray-token"}, container["name"]
+    secret = next(d for d in services if d["kind"] == "Secret")
+    assert "ray-token" in secret["stringData"]
+    # No Service of ours exposes anything beyond the cluster but the API's own port.
+    for document in services:
+        if document["kind"] == "Service":
+            assert document["spec"].get("type", "ClusterIP") == "ClusterIP"
+            assert not {p["port"] for p in document["spec"]["ports"]} & RAY_PORTS
+    policy = next(d for d in services if d["kind"] == "NetworkPolicy")
+    assert policy["spec"]["podSelector"]["matchLabels"]["ray.io/node-type"] == "head"
+    assert {p["port"] for p in policy["spec"]["ingress"][0]["ports"]} == RAY_PORTS
