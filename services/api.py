@@ -27,7 +27,7 @@ from gmd.services.labelling import CandidateViews
 from gmd.services.ratelimit import RateLimitMiddleware
 from gmd.services.settings import Settings, get_settings
 from gmd.services.store import FINISHED, JobStore
-from gmd.services.web import WEB_DIR, labelling, pages, previews
+from gmd.services.web import WEB_DIR, Message, labelling, pages, previews
 
 EVENT_POLL_SECONDS = 0.5
 
@@ -127,10 +127,6 @@ class EvaluatorPublic(BaseModel):
     metric_names: list[str]
     thresholds: dict[str, float]
     report: dict[str, Any]
-
-
-class Message(BaseModel):
-    detail: str
 
 
 class CorpusPublic(BaseModel):

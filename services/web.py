@@ -36,6 +36,8 @@ PNG = {200: {"content": {"image/png": {}}}}
 
 
 class Message(BaseModel):
+    """An error: what went wrong, for a person to read."""
+
     detail: str
 
 
