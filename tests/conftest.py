@@ -74,3 +74,16 @@ def small_dataset(ray_session, tmp_path_factory):
     with contextlib.redirect_stdout(io.StringIO()):
         assert main([*args, "--no-progress"]) == 0
     return out
+
+
+def service_settings(root, token, **api):
+    """Settings of an API and job store living under ``root``: a SQLite store, a data root,
+    the bearer ``token`` and any other API settings (rate limits, upload size)."""
+    from gmd.services.settings import ApiSettings, Settings
+    from gmd.services.store import sqlite_url
+
+    return Settings(
+        database_url=sqlite_url(root / "jobs.db"),
+        data_root=root / "data",
+        api=ApiSettings(token=token, **api),
+    )

@@ -9,8 +9,9 @@ from fastapi.testclient import TestClient
 from gmd.schema import open_dataset
 from gmd.schema.metrics import METRIC_NAMES
 from gmd.services.api import create_app
-from gmd.services.settings import ApiSettings, Settings, load_settings
-from gmd.services.store import sqlite_url
+from gmd.services.settings import Settings, load_settings
+
+from .conftest import service_settings
 
 TOKEN = "test-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -28,11 +29,7 @@ QUICK_JOB = {
 
 @pytest.fixture
 def settings(tmp_path):
-    return Settings(
-        database_url=sqlite_url(tmp_path / "jobs.db"),
-        data_root=tmp_path / "data",
-        api=ApiSettings(token=TOKEN),
-    )
+    return service_settings(tmp_path, TOKEN)
 
 
 @pytest.fixture

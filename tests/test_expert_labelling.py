@@ -21,8 +21,8 @@ from gmd.services.labelling import (
     load_pool,
     next_candidate,
 )
-from gmd.services.settings import ApiSettings, Settings
-from gmd.services.store import sqlite_url
+
+from .conftest import service_settings
 
 TOKEN = "label-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -30,12 +30,8 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 @pytest.fixture
 def settings(tmp_path):
-    return Settings(
-        database_url=sqlite_url(tmp_path / "jobs.db"),
-        data_root=tmp_path / "data",
-        # The export test labels 362 candidates at once, more than a person would.
-        api=ApiSettings(token=TOKEN, write_rate_limit="1000/minute"),
-    )
+    # The export test labels 362 candidates at once, more than a person would.
+    return service_settings(tmp_path, TOKEN, write_rate_limit="1000/minute")
 
 
 @pytest.fixture

@@ -10,19 +10,12 @@ from hypothesis import HealthCheck, given, settings
 
 from gmd.services.api import create_app
 from gmd.services.settings import ApiSettings, Settings
-from gmd.services.store import sqlite_url
+
+from .conftest import service_settings
 
 TOKEN = "fuzz-token"
 # Bounded: every operation gets this many generated requests per run.
 CASES_PER_OPERATION = int(os.environ.get("GMD_FUZZ_CASES", "25"))
-
-
-def _settings(root, **api):
-    return Settings(
-        database_url=sqlite_url(root / "jobs.db"),
-        data_root=root / "data",
-        api=ApiSettings(token=TOKEN, **api),
-    )
 
 
 # The schema does not depend on the settings; the operations are the test's parameters.
@@ -42,8 +35,9 @@ FUZZ = settings(
 @pytest.fixture(scope="module")
 def client(tmp_path_factory):
     app = create_app(
-        _settings(
+        service_settings(
             tmp_path_factory.mktemp("fuzz"),
+            TOKEN,
             rate_limit="1000000/minute",
             write_rate_limit="1000000/minute",
         )
@@ -80,7 +74,8 @@ def test_no_request_gets_a_server_error(client, label, token):
 
 
 def test_bursts_beyond_the_configured_rate_get_429(tmp_path):
-    app = create_app(_settings(tmp_path, rate_limit="20/minute", write_rate_limit="3/minute"))
+    limits = {"rate_limit": "20/minute", "write_rate_limit": "3/minute"}
+    app = create_app(service_settings(tmp_path, TOKEN, **limits))
     auth = {"Authorization": f"Bearer {TOKEN}"}
     with TestClient(app) as client:
         writes = [client.post("/v1/jobs/nope/cancel", headers=auth).status_code for _ in range(5)]

@@ -14,8 +14,9 @@ from gmd.schema import open_dataset
 from gmd.services.api import create_app
 from gmd.services.cli import main
 from gmd.services.coordinator import serve_jobs
-from gmd.services.settings import ApiSettings, Settings
-from gmd.services.store import JobStore, sqlite_url
+from gmd.services.store import JobStore
+
+from .conftest import service_settings
 
 TOKEN = "integrity-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -33,11 +34,7 @@ JOB = {
 
 @pytest.fixture
 def settings(tmp_path):
-    return Settings(
-        database_url=sqlite_url(tmp_path / "jobs.db"),
-        data_root=tmp_path / "data",
-        api=ApiSettings(token=TOKEN),
-    )
+    return service_settings(tmp_path, TOKEN)
 
 
 def _run_queue(settings):

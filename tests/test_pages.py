@@ -11,10 +11,9 @@ import urllib.request
 import pytest
 
 from gmd.services.api import create_app
-from gmd.services.settings import ApiSettings, Settings
-from gmd.services.store import JobStore, sqlite_url
+from gmd.services.store import JobStore
 
-from .conftest import box_on_table
+from .conftest import box_on_table, service_settings
 
 TOKEN = "page-token"
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
@@ -32,11 +31,7 @@ CHROMIUM_ARGS = [
 
 @pytest.fixture
 def settings(tmp_path):
-    return Settings(
-        database_url=sqlite_url(tmp_path / "jobs.db"),
-        data_root=tmp_path / "data",
-        api=ApiSettings(token=TOKEN),
-    )
+    return service_settings(tmp_path, TOKEN)
 
 
 @pytest.fixture

@@ -9,21 +9,15 @@ import pytest
 from fastapi.testclient import TestClient
 
 from gmd.services.api import create_app
-from gmd.services.settings import ApiSettings, Settings
-from gmd.services.store import sqlite_url
 
-from .conftest import box_on_table
+from .conftest import box_on_table, service_settings
 
 AUTH = {"Authorization": "Bearer t"}
 
 
 @pytest.fixture
 def setup(tmp_path):
-    settings = Settings(
-        database_url=sqlite_url(tmp_path / "jobs.db"),
-        data_root=tmp_path / "data",
-        api=ApiSettings(token="t", max_upload_bytes=200_000),
-    )
+    settings = service_settings(tmp_path, "t", max_upload_bytes=200_000)
     with TestClient(create_app(settings)) as client:
         yield client, tmp_path
 
