@@ -47,13 +47,16 @@ def sha256_tree(root: Path) -> str:
     return digest.hexdigest()
 
 
+SHARD_FILES = ("images.zarr", "grasps.parquet", "objects.parquet")
+
+
+def _checksum(path: Path) -> str:
+    return sha256_tree(path) if path.is_dir() else sha256_file(path)
+
+
 def shard_checksums(shard_dir: Path) -> dict[str, str]:
     """sha256 of each file of a shard, the zarr store hashed as one tree."""
-    return {
-        "images.zarr": sha256_tree(shard_dir / "images.zarr"),
-        "grasps.parquet": sha256_file(shard_dir / "grasps.parquet"),
-        "objects.parquet": sha256_file(shard_dir / "objects.parquet"),
-    }
+    return {name: _checksum(shard_dir / name) for name in SHARD_FILES}
 
 
 def _atomic_write_json(path: Path, payload: dict[str, Any]) -> None:
@@ -207,8 +210,7 @@ def verify_shard(root: str | os.PathLike, shard_id: str) -> list[str]:
         if not path.exists():
             problems.append(f"{name} is missing")
             continue
-        found = sha256_tree(path) if path.is_dir() else sha256_file(path)
-        if found != expected:
+        if _checksum(path) != expected:
             problems.append(f"{name} does not match its sha256 in the manifest")
     extra = sorted(p.name for p in shard_dir.iterdir() if p.name not in entry["sha256"])
     problems += [f"{name} is not part of the shard" for name in extra]

@@ -143,10 +143,15 @@ def labelling_order(
     return members[np.lexsort((group_of, rank))], "stratified", None
 
 
+def decided_candidates(labels) -> set[int]:
+    """Candidates someone accepted or rejected: a skip is not a label."""
+    return {label.candidate for label in labels if label.decision != "skip"}
+
+
 def next_candidate(order: np.ndarray, labels, annotator: str) -> int | None:
     """The first candidate in ``order`` nobody has accepted or rejected and this annotator
     has not skipped; None when the pool is done."""
-    decided = {label.candidate for label in labels if label.decision != "skip"}
+    decided = decided_candidates(labels)
     skipped = {
         label.candidate
         for label in labels

@@ -22,6 +22,7 @@ from gmd.services.auth import require_token
 from gmd.services.labelling import (
     CandidatePool,
     PoolError,
+    decided_candidates,
     export_expert_set,
     labelling_order,
     load_pool,
@@ -175,14 +176,18 @@ class NextPublic(BaseModel):
     order: str
 
 
+# A name shown on the page and stored with each label: letters, digits and . @ + - space.
+AnnotatorName = Annotated[str, Field(min_length=1, max_length=128, pattern=r"^[\w.@+\- ]+$")]
+
+
 class LabelCreate(BaseModel):
     candidate: int = Field(ge=0)
     decision: Literal["accept", "reject", "skip"]
-    annotator: str = Field(min_length=1, max_length=128, pattern=r"^[\w.@+\- ]+$")
+    annotator: AnnotatorName
 
 
 class Annotator(BaseModel):
-    annotator: str = Field(min_length=1, max_length=128, pattern=r"^[\w.@+\- ]+$")
+    annotator: AnnotatorName
 
 
 class LabelPublic(BaseModel):
@@ -257,8 +262,8 @@ def _pools(request: Request, settings: Settings) -> PoolsPublic:
     for name in pool_paths(settings.data_root):
         pool = _pool(name, settings)
         _, order, _ = _order(request, pool)
-        decided = {lb.candidate for lb in store.labels(name) if lb.decision != "skip"}
-        data.append(PoolPublic(name=name, candidates=len(pool), labelled=len(decided), order=order))
+        labelled = len(decided_candidates(store.labels(name)))
+        data.append(PoolPublic(name=name, candidates=len(pool), labelled=labelled, order=order))
     return PoolsPublic(data=data, count=len(data))
 
 
@@ -276,7 +281,7 @@ def _next(request: Request, settings: Settings, name: str, annotator: str) -> Ne
     labels = request.app.state.store.labels(name)
     candidate = next_candidate(order, labels, annotator)
     progress = ProgressPublic(
-        labelled=len({lb.candidate for lb in labels if lb.decision != "skip"}),
+        labelled=len(decided_candidates(labels)),
         total=len(pool),
         mine=sum(lb.annotator == annotator for lb in labels),
     )
