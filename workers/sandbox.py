@@ -10,7 +10,6 @@ from __future__ import annotations
 import multiprocessing
 import os
 import signal
-import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -45,7 +44,7 @@ def _child(connection, function, args, kwargs, memory_bytes: int) -> None:
     except MemoryError:
         result = ("memory", None)
     except BaseException as error:  # anything else is this object's failure, not ours
-        result = ("error", f"{type(error).__name__}: {error}"[:300], traceback.format_exc())
+        result = ("error", f"{type(error).__name__}: {error}"[:300])
     try:
         connection.send(result)
     except MemoryError:
