@@ -74,8 +74,11 @@ CHAOS = textwrap.dedent(
             time.sleep(0.05)
         if blow == "kill":  # a worker process in the middle of a shard task, SIGKILL
             while not done.is_set():
-                busy = [p for p in psutil.process_iter(["cmdline"])
-                        if (p.info["cmdline"] or [""])[0].startswith("ray::process_shard")]
+                # Ray workers in a shard task; not their sandbox children, which carry
+                # the same title (a killed child fails its object, as a crash would).
+                tasks = {p.pid: p for p in psutil.process_iter(["cmdline", "ppid"])
+                         if (p.info["cmdline"] or [""])[0].startswith("ray::process_shard")}
+                busy = [p for p in tasks.values() if p.info["ppid"] not in tasks]
                 if busy:
                     rng.choice(busy).kill()
                     landed.append("kill")
