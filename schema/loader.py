@@ -7,6 +7,7 @@ Nothing here imports torch: a PyTorch DataLoader takes any object with ``__len__
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
@@ -123,6 +124,9 @@ class GraspImageDataset:
     objects : only images of these object ids (a split from ``split_by_object``), or all
     transform : called on each item dict, returns the item (e.g. adds ``grasp_targets``)
     quality_column : a grasps.parquet column carried as ``PlanarGrasps.quality``
+    labeller : relabels each image: called with the image's rows of grasps.parquet (a
+        pyarrow.Table), returns (n,) 0/1 labels that replace the ``label`` column's (a
+        labelling policy of your own, from the metric columns)
 
     Items are dicts: ``depth`` (h, w) float32 metres, ``grasps`` PlanarGrasps (labels
     included), ``object_id``, ``shard_id``, ``image_id``, ``intrinsics`` (3, 3) and
@@ -135,10 +139,12 @@ class GraspImageDataset:
         objects: Sequence[str] | None = None,
         transform: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
         quality_column: str | None = None,
+        labeller: Callable[[Any], np.ndarray] | None = None,
     ):
         self.dataset = dataset if isinstance(dataset, Dataset) else open_dataset(str(dataset))
         self.transform = transform
         self.quality_column = quality_column
+        self.labeller = labeller
         wanted = None if objects is None else set(objects)
         self._index: list[tuple[str, int]] = []
         self._object_of: dict[tuple[str, int], str] = {}
@@ -164,7 +170,9 @@ class GraspImageDataset:
     def split(self, fractions: Mapping[str, float], seed: int = 0) -> dict[str, GraspImageDataset]:
         """Datasets of disjoint object sets (``split_by_object``), sharing this transform."""
         return {
-            name: GraspImageDataset(self.dataset, ids, self.transform, self.quality_column)
+            name: GraspImageDataset(
+                self.dataset, ids, self.transform, self.quality_column, self.labeller
+            )
             for name, ids in split_by_object(self.object_ids, fractions, seed).items()
         }
 
@@ -187,9 +195,12 @@ class GraspImageDataset:
         table = rows.get(image_id)
         if table is None:
             table = self.dataset.grasps(shard_id).slice(0, 0)
+        grasps = PlanarGrasps.from_table(table, extrinsics, self.quality_column)
+        if self.labeller is not None:
+            grasps = dataclasses.replace(grasps, labels=self.labeller(table))
         item = {
             "depth": group["depth"][image_id],
-            "grasps": PlanarGrasps.from_table(table, extrinsics, self.quality_column),
+            "grasps": grasps,
             "object_id": self._object_of[(shard_id, image_id)],
             "shard_id": shard_id,
             "image_id": image_id,

@@ -254,6 +254,113 @@ def _bench_parser(commands) -> None:
     )
     soak.add_argument("--samples", action="store_true", help="print every RSS sample")
     soak.set_defaults(handler=_cmd_bench_soak)
+    pipeline = kinds.add_parser(
+        "pipeline",
+        help="CPU-seconds per object and per stage at the paper's density, trials, memory, "
+        "lazy against exhaustive, and the cost of a 20,000-object corpus",
+    )
+    pipeline.add_argument("--objects", type=int, default=5, help="demo objects (default 5)")
+    pipeline.add_argument("--workers", type=int, default=2, help="processes at a time (2)")
+    pipeline.add_argument(
+        "--cores", default="2,16,64,256", help="core counts to project to (2,16,64,256)"
+    )
+    pipeline.add_argument(
+        "--exhaustive",
+        action="store_true",
+        help="also measure exhaustive mode (all 36 metrics for every grasp; about 850 "
+        "CPU-s per object) instead of estimating it",
+    )
+    pipeline.add_argument("--grid-step", type=float, default=None, help="m (paper: 0.005)")
+    pipeline.add_argument("--angles", type=int, default=None, help="grasp angles (paper: 20)")
+    pipeline.add_argument("--seed", type=int, default=0)
+    pipeline.add_argument("--out", default=None, help="also write the JSON report here")
+    pipeline.set_defaults(handler=_cmd_bench_pipeline)
+    quality = kinds.add_parser(
+        "quality",
+        help="train a grasp network on hybrid, epsilon-only and sim-success-only labels; "
+        "test each on unseen objects (needs the train and plots extras)",
+    )
+    quality.add_argument(
+        "--quick", action="store_true", help="4 objects, small images, 2 epochs (CI size)"
+    )
+    quality.add_argument("--objects", type=int, default=None, help="random_urdfs objects (40)")
+    quality.add_argument("--epochs", type=int, default=None, help="training epochs (30)")
+    quality.add_argument("--poses", type=int, default=None, help="attempts per test object (10)")
+    quality.add_argument(
+        "--seeds",
+        default=None,
+        help="comma-separated seeds, one split and training run each, pooled (0,1,2; --quick: 0)",
+    )
+    quality.add_argument("--workers", type=int, default=None, help="CPUs of the local Ray")
+    quality.add_argument("--cache-dir", default=None, help="preparation cache directory")
+    quality.add_argument(
+        "--out", default="quality-report", help="report directory (default quality-report)"
+    )
+    quality.add_argument("--json", action="store_true", help="print the JSON report")
+    quality.set_defaults(handler=_cmd_bench_quality)
+
+
+def _cmd_bench_pipeline(args) -> int:
+    from gmd.services.bench import bench_pipeline
+
+    try:
+        cores = tuple(int(c) for c in args.cores.split(","))
+    except ValueError:
+        raise ValueError(f"--cores takes comma-separated integers, got {args.cores!r}") from None
+    if args.objects < 1 or args.workers < 1 or min(cores) < 1:
+        raise ValueError("--objects, --workers and every --cores entry must be at least 1")
+    report = bench_pipeline(
+        args.objects, args.workers, cores, args.exhaustive, args.grid_step, args.angles, args.seed
+    )
+    text = json.dumps(report, indent=2)
+    if args.out:
+        Path(args.out).write_text(text)
+    print(text)
+    return 0
+
+
+def _cmd_bench_quality(args) -> int:
+    import importlib.util
+
+    missing = [m for m in ("torch", "matplotlib") if importlib.util.find_spec(m) is None]
+    if missing:
+        raise ValueError(
+            f"gmd bench quality needs {' and '.join(missing)}: pip install "
+            "'gmd-factory[train,plots]' (CPU PyTorch: add --extra-index-url "
+            "https://download.pytorch.org/whl/cpu)"
+        )
+
+    from gmd.services.quality import QualityParams, bench_quality, format_table
+
+    params = QualityParams.quick() if args.quick else QualityParams()
+    changes = {}
+    if args.seeds is not None:
+        try:
+            changes["seeds"] = tuple(int(seed) for seed in args.seeds.split(","))
+        except ValueError:
+            raise ValueError(
+                f"--seeds takes comma-separated integers, got {args.seeds!r}"
+            ) from None
+    if args.objects is not None:
+        changes["n_objects"] = args.objects
+    if args.poses is not None:
+        changes["poses"] = args.poses
+    if args.epochs is not None:
+        changes["net"] = dataclasses.replace(params.net, epochs=args.epochs)
+    if any(v is not None and v < 1 for v in (args.objects, args.poses, args.epochs)):
+        raise ValueError("--objects, --poses and --epochs must be at least 1")
+    params = dataclasses.replace(params, **changes)
+
+    def log(message: str) -> None:
+        print(f"[quality] {message}", file=sys.stderr, flush=True)
+
+    report = bench_quality(params, args.out, args.workers, args.cache_dir, log)
+    print(json.dumps(report, indent=2) if args.json else format_table(report))
+    print(
+        f"report: {Path(args.out) / 'quality.json'}, plot: {Path(args.out) / 'quality.png'}",
+        file=sys.stderr,
+    )
+    return 0
 
 
 def _cmd_bench_soak(args) -> int:

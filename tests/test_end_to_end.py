@@ -204,8 +204,9 @@ def test_exhaustive_run_keeps_every_candidate_with_all_36_metrics(ray_session, t
 def test_metrics_option_computes_only_the_groups_asked_for(ray_session, tmp_path, capsys):
     out = tmp_path / "priori"
     coarse = ["--grid-step", "0.03", "--angles", "4", "--views", "1", "--image-size", "96"]
+    asked = ["--metrics", "shape,wrench", *coarse]
     code, _, _ = _run(
-        capsys, "--demo", "--limit", "1", "--metrics", "shape,wrench", "--out", str(out), *coarse
+        capsys, "--demo", "--limit", "1", *asked, "--evaluator", "provisional", "--out", str(out)
     )
     assert code == 0
     grasps = open_dataset(str(out)).grasps()
@@ -215,6 +216,17 @@ def test_metrics_option_computes_only_the_groups_asked_for(ray_session, tmp_path
     )
     assert grasps.column("axis_alignment").null_count == 0
     assert grasps.column("sim_success").null_count == grasps.num_rows
+    # With the evaluator the asked groups come for every grasp and the labels are the
+    # lazy evaluator's: the grasps its coarse tree passes got the trials too, not all did.
+    out = tmp_path / "evaluated"
+    code, _, _ = _run(capsys, "--demo", "--limit", "1", *asked, "--out", str(out))
+    assert code == 0
+    grasps = open_dataset(str(out)).grasps()
+    assert grasps.column("axis_alignment").null_count == 0
+    stage = np.asarray(grasps.column("stage").to_pylist())
+    assert set(stage) == {"coarse", "fine"}
+    trialled = ~np.isnan(grasps.column("sim_success").to_numpy(zero_copy_only=False))
+    assert trialled[stage == "fine"].all() and not trialled.all()
     code, _, err = _run(capsys, "--demo", "--metrics", "friction", "--out", str(tmp_path / "x"))
     assert code == 2 and "unknown metric group 'friction'" in err
 

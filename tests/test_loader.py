@@ -177,3 +177,29 @@ def test_other_readers_open_the_parquet_files(small_dataset, tmp_path, monkeypat
     assert set(loaded["stage"]) <= {"provisional", "coarse", "fine"}
     objects = glob.glob(str(small_dataset / "shards" / "*" / "objects.parquet"))
     assert datasets.load_dataset("parquet", data_files=objects, split="train").num_rows == 2
+
+
+def test_a_labeller_relabels_every_image_from_its_own_rows(small_dataset):
+    def force_closure(rows):
+        return (rows.column("force_closure").to_numpy(zero_copy_only=False) == 1).astype(int)
+
+    dataset = open_dataset(str(small_dataset))
+
+    def rows_of(item):
+        table = dataset.grasps(item["shard_id"])
+        return table.filter(pc.equal(table["image_id"], item["image_id"]))
+
+    plain = GraspImageDataset(dataset)
+    relabelled = GraspImageDataset(dataset, labeller=force_closure)
+    changed = 0
+    for i in range(len(plain)):
+        before, after = plain[i]["grasps"], relabelled[i]["grasps"]
+        np.testing.assert_array_equal(after.packed, before.packed)
+        np.testing.assert_array_equal(after.labels, force_closure(rows_of(plain[i])))
+        changed += int((after.labels != before.labels).sum())
+    # Force closure is not the evaluator's label: some grasps must have changed.
+    assert changed > 0
+    # Splits keep the labeller.
+    for part in relabelled.split({"a": 0.5, "b": 0.5}).values():
+        item = part[0]
+        np.testing.assert_array_equal(item["grasps"].labels, force_closure(rows_of(item)))

@@ -105,3 +105,18 @@ def demo_corpus() -> list[CorpusEntry]:
 
     root = Path(pybullet_data.getDataPath())
     return [CorpusEntry(name, str(root / name)) for name in DEMO_OBJECTS]
+
+
+def random_objects(first: int, count: int) -> list[CorpusEntry]:
+    """pybullet_data's random_urdfs ``first`` to ``first + count - 1`` (000 to 999).
+
+    The shipped evaluator's reference set uses the demo objects (random_urdfs 000 to 009
+    and five others), so objects from 100 up are unseen by it.
+    """
+    import pybullet_data
+
+    if not (0 <= first and first + count <= 1000 and count >= 0):
+        raise ValueError(f"random_urdfs has objects 0 to 999; {first} + {count} leaves them")
+    root = Path(pybullet_data.getDataPath())
+    names = (f"random_urdfs/{i:03d}/{i:03d}.urdf" for i in range(first, first + count))
+    return [CorpusEntry(name, str(root / name)) for name in names]

@@ -26,6 +26,7 @@ from gmd.workers.priori import (
     mass_metrics,
     object_radius,
     pad_metrics,
+    perturbed_candidates,
     robust_offsets,
     robust_priori_metrics,
     shape_metrics,
@@ -301,3 +302,36 @@ GROUP_FUNCTIONS: dict[str, GroupFunction] = {
     "contrastive": _contrastive,
 }
 assert set(GROUP_FUNCTIONS) == set(GROUP_SPECS)
+
+
+def robust_epsilon(store: MetricStore, indices: np.ndarray | None = None) -> np.ndarray:
+    """Dex-Net 2.0's robust ε: the mean ``epsilon_quality`` over the perturbations that
+    ``robust_priori`` draws (0 for a perturbed grasp out of force closure).
+
+    Not one of the 36 metrics: it is the label of the ε-only policy that ``gmd bench
+    quality`` compares against (Dex-Net 2.0 thresholds it). Contacts are recomputed for
+    every perturbed grasp, as for ``robust_force_closure``.
+
+    Returns
+    -------
+    robust_epsilon : (k,) float64 for ``indices`` (all candidates by default)
+    """
+    ctx = store.context
+    p = ctx.metric_params
+    idx = np.arange(len(store)) if indices is None else np.asarray(indices)
+    offsets = robust_offsets(
+        ctx.rng("robust_priori"), p.robust_samples, p.position_sigma, p.angle_sigma
+    )
+    contacts = compute_contacts(
+        ctx.mesh, perturbed_candidates(ctx.subset(idx), offsets), ctx.gripper
+    )
+    epsilon = wrench_metrics(
+        contacts.points,
+        -contacts.normals,
+        contacts.metrics["force_closure"] == 1,
+        ctx.center_of_mass,
+        ctx.radius,
+        ctx.gripper.friction,
+        p.wrench,
+    )["epsilon_quality"]
+    return epsilon.reshape(len(idx), len(offsets)).mean(axis=1)

@@ -13,6 +13,9 @@ import hashlib
 import json
 import time
 import traceback
+from collections import Counter
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -99,6 +102,9 @@ class ObjectResult:
     intrinsics: np.ndarray | None = None
     extrinsics: np.ndarray | None = None
     grasps: dict[str, np.ndarray] | None = None  # columns, rows of all images
+    # Wall seconds per stage (STAGES), for `gmd bench pipeline`; not written to the shard.
+    stage_seconds: Counter[str] = field(default_factory=Counter)
+    group_candidates: Counter[str] = field(default_factory=Counter)  # computed per group
 
 
 _EVALUATORS: dict[str, Evaluator] = {}
@@ -115,6 +121,20 @@ def evaluator_for(name: str) -> Evaluator:
     return _EVALUATORS[name]
 
 
+# The stages `stage_seconds` names; metric groups are named by their group (contacts, ...).
+STAGES = ("prepare", "sample", "centre", "evaluator", "balance", "render", "project")
+
+
+@contextmanager
+def timed(seconds: Counter[str], stage: str) -> Iterator[None]:
+    """Add the wall time of the block to ``seconds[stage]``."""
+    started = time.perf_counter()
+    try:
+        yield
+    finally:
+        seconds[stage] += time.perf_counter() - started
+
+
 def object_rng(seed: int, object_id: str) -> np.random.Generator:
     """A generator that depends only on the job seed and the object, not on sharding."""
     digest = hashlib.sha256(object_id.encode()).digest()
@@ -127,8 +147,9 @@ def process_object(
     """Run the whole pipeline for one object; failures come back as a failed row."""
     started, cpu_started = time.perf_counter(), time.process_time()
     row: dict[str, Any] = {"object_id": entry.object_id, "source": entry.path, "status": "ok"}
+    seconds: Counter[str] = Counter()
     try:
-        result = _annotate(entry, params, cache_dir, row)
+        result = _annotate(entry, params, cache_dir, row, seconds)
     except MeshRejected as error:
         row.update(status="failed", error=str(error))
         result = ObjectResult(row)
@@ -139,6 +160,7 @@ def process_object(
             error=f"{type(error).__name__}: {error} (at {Path(last.filename).name}:{last.lineno})",
         )
         result = ObjectResult(row)
+    result.stage_seconds = seconds
     row["seconds"] = time.perf_counter() - started
     row["cpu_seconds"] = time.process_time() - cpu_started
     return result
@@ -156,14 +178,25 @@ class ObjectMetrics:
 
 
 def object_metrics(
-    entry: CorpusEntry, params: JobParams, cache_dir: Path | None, row: dict[str, Any]
+    entry: CorpusEntry,
+    params: JobParams,
+    cache_dir: Path | None,
+    row: dict[str, Any],
+    seconds: Counter[str] | None = None,
 ) -> ObjectMetrics:
     """Load, prepare, sample, compute contacts and centre: a store ready for any metric."""
     gripper = params.gripper
-    prepared = _prepare(entry, params, cache_dir, row)
-    sampled = sample_candidates(prepared.mesh.bounds, gripper.max_opening, params.sampling)
-    contacts = compute_contacts(prepared.mesh, sampled, gripper)
-    candidates, contacts, sampled_id = centre_on_contacts(prepared.mesh, sampled, contacts, gripper)
+    seconds = Counter() if seconds is None else seconds
+    with timed(seconds, "prepare"):
+        prepared = _prepare(entry, params, cache_dir, row)
+    with timed(seconds, "sample"):
+        sampled = sample_candidates(prepared.mesh.bounds, gripper.max_opening, params.sampling)
+    with timed(seconds, "contacts"):
+        contacts = compute_contacts(prepared.mesh, sampled, gripper)
+    with timed(seconds, "centre"):
+        candidates, contacts, sampled_id = centre_on_contacts(
+            prepared.mesh, sampled, contacts, gripper
+        )
     context = _context(entry, params, prepared, candidates)
     return ObjectMetrics(prepared, sampled, candidates, sampled_id, MetricStore(context, contacts))
 
@@ -223,6 +256,10 @@ def grasps_metrics(
 def label_grasps(store: MetricStore, params: JobParams) -> dict[str, np.ndarray]:
     """Label every candidate of an object: the evaluator, lazily, or the provisional rule.
 
+    Groups in ``params.groups`` are computed for every candidate first; the evaluator's
+    lazy walk and fill-in then compute only what is still missing, so the labels are the
+    ones a plain job gives.
+
     Returns
     -------
     columns : dict with ``label`` (n,) int8, ``stage`` (n,) object, ``rejected_by`` (n,)
@@ -233,7 +270,7 @@ def label_grasps(store: MetricStore, params: JobParams) -> dict[str, np.ndarray]
     complete = params.exhaustive and set(params.groups) == set(GROUP_SPECS)
     if params.exhaustive:
         store.compute_all(params.groups)
-    if evaluator is None or (params.exhaustive and not complete):
+    if evaluator is None:
         if not params.exhaustive:
             # Only candidates in force closure can pass the provisional rule.
             store.compute("trial", np.flatnonzero(store.values["force_closure"] == 1))
@@ -265,23 +302,34 @@ def label_grasps(store: MetricStore, params: JobParams) -> dict[str, np.ndarray]
 
 
 def _annotate(
-    entry: CorpusEntry, params: JobParams, cache_dir: Path | None, row: dict[str, Any]
+    entry: CorpusEntry,
+    params: JobParams,
+    cache_dir: Path | None,
+    row: dict[str, Any],
+    seconds: Counter[str],
 ) -> ObjectResult:
-    gripper = params.gripper
     rng = object_rng(params.seed, entry.object_id)
-    found = object_metrics(entry, params, cache_dir, row)
+    found = object_metrics(entry, params, cache_dir, row, seconds)
     prepared, candidates, sampled_id, store = (
         found.prepared,
         found.candidates,
         found.sampled_id,
         found.store,
     )
-    decided = label_grasps(store, params)
+    groups_before = sum(store.seconds.values())
+    with timed(seconds, "evaluator"):
+        decided = label_grasps(store, params)
+    # The evaluator's own time: what labelling took beyond the metric groups it asked for.
+    seconds["evaluator"] -= sum(store.seconds.values()) - groups_before
+    seconds.update(store.seconds)
     labels = decided["label"]
-    if params.exhaustive:
-        keep = np.arange(len(candidates))
-    else:
-        keep = balance(labels, decided["rejected_by"], rng)
+    computed = Counter(store.computed)
+    computed["contacts"] = len(found.sampled)  # before centring, outside the store
+    with timed(seconds, "balance"):
+        if params.exhaustive:
+            keep = np.arange(len(candidates))
+        else:
+            keep = balance(labels, decided["rejected_by"], rng)
     metrics = store.values
     row.update(
         n_candidates=len(found.sampled),
@@ -293,9 +341,34 @@ def _annotate(
         + params.metrics.robust_trials * store.computed["robust_trials"],
     )
 
-    intrinsics, extrinsics = sample_cameras(prepared.mesh.bounds.mean(axis=0), rng, params.camera)
-    renderer = renderer_for(params.camera.width, params.camera.height)
-    depth = renderer.render(prepared.mesh, intrinsics, extrinsics, params.camera.table_size)
+    with timed(seconds, "render"):
+        intrinsics, extrinsics = sample_cameras(
+            prepared.mesh.bounds.mean(axis=0), rng, params.camera
+        )
+        renderer = renderer_for(params.camera.width, params.camera.height)
+        depth = renderer.render(prepared.mesh, intrinsics, extrinsics, params.camera.table_size)
+    with timed(seconds, "project"):
+        grasps = _image_rows(
+            params, candidates, sampled_id, keep, decided, metrics, intrinsics, extrinsics
+        )
+    return ObjectResult(
+        row, depth, intrinsics, extrinsics, grasps, stage_seconds=seconds, group_candidates=computed
+    )
+
+
+def _image_rows(
+    params: JobParams,
+    candidates: Candidates,
+    sampled_id: np.ndarray,
+    keep: np.ndarray,
+    decided: dict[str, np.ndarray],
+    metrics: dict[str, np.ndarray],
+    intrinsics: np.ndarray,
+    extrinsics: np.ndarray,
+) -> dict[str, np.ndarray]:
+    """grasps.parquet columns of the kept grasps, projected into every image."""
+    gripper = params.gripper
+    labels = decided["label"]
 
     centers, phis = candidates.centers[keep], candidates.phis[keep]
     widths = np.where(
@@ -323,8 +396,7 @@ def _annotate(
         }
         for key, values in per_image.items():
             columns.setdefault(key, []).append(values)
-    grasps = {key: np.concatenate(parts) for key, parts in columns.items()}
-    return ObjectResult(row, depth, intrinsics, extrinsics, grasps)
+    return {key: np.concatenate(parts) for key, parts in columns.items()}
 
 
 def process_shard(
@@ -341,6 +413,27 @@ def process_shard(
     summary : dict with ``shard_id``, ``temp_dir`` (to commit) and ``counts``
     """
     results = [process_object(e, params, Path(cache_dir) if cache_dir else None) for e in entries]
+    temp_dir, counts = write_results(shard_id, results, params, dataset_root)
+    return {
+        "shard_id": shard_id,
+        "temp_dir": str(temp_dir),
+        "counts": counts,
+        "objects": [
+            {
+                "object_id": r.row["object_id"],
+                "status": r.row["status"],
+                "error": r.row.get("error"),
+                "seconds": r.row["seconds"],
+            }
+            for r in results
+        ],
+    }
+
+
+def write_results(
+    shard_id: str, results: list[ObjectResult], params: JobParams, dataset_root: str
+) -> tuple[Path, dict[str, int]]:
+    """Write annotated objects as one uncommitted shard: its temporary folder and counts."""
     depth, intrinsics, extrinsics, object_index, grasp_parts = [], [], [], [], []
     image_offset = 0
     for index, result in enumerate(results):
@@ -382,20 +475,7 @@ def process_shard(
         "trials": sum(r.row.get("n_trials") or 0 for r in results),
         "candidates": sum(r.row.get("n_candidates") or 0 for r in results),
     }
-    return {
-        "shard_id": shard_id,
-        "temp_dir": str(temp_dir),
-        "counts": counts,
-        "objects": [
-            {
-                "object_id": r.row["object_id"],
-                "status": r.row["status"],
-                "error": r.row.get("error"),
-                "seconds": r.row["seconds"],
-            }
-            for r in results
-        ],
-    }
+    return temp_dir, counts
 
 
 def _grasp_table(parts: list[dict[str, np.ndarray]]) -> pa.Table:

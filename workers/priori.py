@@ -163,10 +163,16 @@ def robust_priori_metrics(
     mesh, candidates: Candidates, gripper: GripperSpec, offsets: np.ndarray
 ) -> dict[str, np.ndarray]:
     """``robust_force_closure``: share of perturbed grasps in force closure."""
+    perturbed = compute_contacts(mesh, perturbed_candidates(candidates, offsets), gripper)
+    closure = perturbed.metrics["force_closure"].reshape(len(candidates), len(offsets))
+    return {"robust_force_closure": closure.mean(axis=1)}
+
+
+def perturbed_candidates(candidates: Candidates, offsets: np.ndarray) -> Candidates:
+    """Every candidate moved by every offset: n * k grasps, the k of candidate i at rows
+    i * k to (i + 1) * k."""
     n, k = len(candidates), len(offsets)
     centers = np.repeat(candidates.centers, k, axis=0)
     centers[:, :2] += np.tile(offsets[:, :2], (n, 1))
     phis = np.repeat(candidates.phis, k) + np.tile(offsets[:, 2], n)
-    perturbed = compute_contacts(mesh, Candidates(centers=centers, phis=phis), gripper)
-    closure = perturbed.metrics["force_closure"].reshape(n, k)
-    return {"robust_force_closure": closure.mean(axis=1)}
+    return Candidates(centers=centers, phis=phis)
