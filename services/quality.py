@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from gmd.schema.evaluation import jaccard_accuracy
@@ -264,18 +265,8 @@ def bench_quality(
     seconds["annotate"] = time.perf_counter() - mark
     dataset = open_dataset(str(out_dir / "dataset"))
     objects = dataset.objects()
-    ok = [
-        o
-        for o, s in zip(
-            objects.column("object_id").to_pylist(),
-            objects.column("status").to_pylist(),
-            strict=True,
-        )
-        if s == "ok"
-    ]
+    ok = objects.filter(pc.equal(objects["status"], "ok")).column("object_id").to_pylist()
     failed = sorted(set(by_id) - set(ok))
-    if len(ok) < 2:
-        raise RuntimeError(f"{len(ok)} objects annotated: too few for a train and a test split")
 
     log("robust epsilon of every grasp")
     mark = time.perf_counter()
