@@ -87,3 +87,17 @@ def service_settings(root, token, **api):
         data_root=root / "data",
         api=ApiSettings(token=token, **api),
     )
+
+
+# A job request the API accepts and a coordinator finishes in seconds: two demo objects on a
+# coarse grid, one small view each, provisional labels.
+QUICK_JOB = {
+    "corpus": "demo",
+    "limit": 2,
+    "grid_step": 0.03,
+    "angles": 4,
+    "views": 1,
+    "image_size": 64,
+    "shard_size": 1,
+    "evaluator": "provisional",
+}

@@ -11,20 +11,10 @@ from gmd.schema.metrics import METRIC_NAMES
 from gmd.services.api import create_app
 from gmd.services.settings import Settings, load_settings
 
-from .conftest import service_settings
+from .conftest import QUICK_JOB, service_settings
 
 TOKEN = "test-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
-QUICK_JOB = {
-    "corpus": "demo",
-    "limit": 2,
-    "grid_step": 0.03,
-    "angles": 4,
-    "views": 1,
-    "image_size": 64,
-    "shard_size": 1,
-    "evaluator": "provisional",
-}
 
 
 @pytest.fixture

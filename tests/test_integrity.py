@@ -16,20 +16,10 @@ from gmd.services.cli import main
 from gmd.services.coordinator import serve_jobs
 from gmd.services.store import JobStore
 
-from .conftest import service_settings
+from .conftest import QUICK_JOB, service_settings
 
 TOKEN = "integrity-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
-JOB = {
-    "corpus": "demo",
-    "limit": 2,
-    "grid_step": 0.03,
-    "angles": 4,
-    "views": 1,
-    "image_size": 64,
-    "shard_size": 1,
-    "evaluator": "provisional",
-}
 
 
 @pytest.fixture
@@ -54,7 +44,7 @@ def _verify(dataset, *flags):
 
 def test_damaged_shards_are_flagged_refused_and_rewritten(ray_session, settings):
     with TestClient(create_app(settings)) as client:
-        job = client.post("/v1/jobs", json=JOB, headers=AUTH).json()
+        job = client.post("/v1/jobs", json=QUICK_JOB, headers=AUTH).json()
         _run_queue(settings)
         done = client.get(f"/v1/jobs/{job['id']}").json()
         assert done["state"] == "succeeded"
