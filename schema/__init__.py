@@ -18,7 +18,7 @@ from gmd.schema.loader import (
     with_targets,
 )
 from gmd.schema.metrics import METRIC_GROUPS, METRIC_NAMES
-from gmd.schema.reader import Dataset, ImageRecord, open_dataset
+from gmd.schema.reader import Dataset, ImageRecord, ShardImages, open_dataset
 from gmd.schema.tables import GRASPS_SCHEMA, OBJECTS_SCHEMA, SCHEMA_VERSION
 
 __all__ = [
@@ -35,6 +35,7 @@ __all__ = [
     "split_by_object",
     "with_targets",
     "ImageRecord",
+    "ShardImages",
     "grasp_corners",
     "open_dataset",
     "project_grasps",

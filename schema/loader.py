@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from gmd.schema.grasps import PlanarGrasps
-from gmd.schema.reader import Dataset, open_dataset
+from gmd.schema.reader import Dataset, ShardImages, open_dataset
 
 
 def split_by_object(
@@ -157,7 +157,7 @@ class GraspImageDataset:
                     self._index.append((shard_id, image_id))
                     self._object_of[(shard_id, image_id)] = object_id
         # Opened on first use in each process, so a DataLoader's workers each open their own.
-        self._shards: dict[str, tuple[Any, dict[int, Any]]] = {}
+        self._shards: dict[str, ShardImages] = {}
 
     def __len__(self) -> int:
         return len(self._index)
@@ -176,36 +176,27 @@ class GraspImageDataset:
             for name, ids in split_by_object(self.object_ids, fractions, seed).items()
         }
 
-    def _shard(self, shard_id: str):
+    def _shard(self, shard_id: str) -> ShardImages:
         if shard_id not in self._shards:
-            table = self.dataset.grasps(shard_id)
-            image_ids = table.column("image_id").to_numpy()
-            order = np.argsort(image_ids, kind="stable")
-            starts = np.searchsorted(image_ids[order], np.arange(image_ids.max(initial=-1) + 2))
-            rows = {i: table.take(order[starts[i] : starts[i + 1]]) for i in range(len(starts) - 1)}
-            self._shards[shard_id] = (self.dataset.images_group(shard_id), rows)
+            self._shards[shard_id] = self.dataset.shard_images(shard_id)
         return self._shards[shard_id]
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         if not -len(self) <= index < len(self):
             raise IndexError(f"index {index} out of range for {len(self)} images")
         shard_id, image_id = self._index[index]
-        group, rows = self._shard(shard_id)
-        extrinsics = group["extrinsics"][image_id]
-        table = rows.get(image_id)
-        if table is None:
-            table = self.dataset.grasps(shard_id).slice(0, 0)
-        grasps = PlanarGrasps.from_table(table, extrinsics, self.quality_column)
+        record = self._shard(shard_id).record(image_id)
+        grasps = PlanarGrasps.from_table(record.grasps, record.extrinsics, self.quality_column)
         if self.labeller is not None:
-            grasps = dataclasses.replace(grasps, labels=self.labeller(table))
+            grasps = dataclasses.replace(grasps, labels=self.labeller(record.grasps))
         item = {
-            "depth": group["depth"][image_id],
+            "depth": record.depth,
             "grasps": grasps,
-            "object_id": self._object_of[(shard_id, image_id)],
+            "object_id": record.object_id,
             "shard_id": shard_id,
             "image_id": image_id,
-            "intrinsics": group["intrinsics"][image_id],
-            "extrinsics": extrinsics,
+            "intrinsics": record.intrinsics,
+            "extrinsics": record.extrinsics,
         }
         return self.transform(item) if self.transform else item
 

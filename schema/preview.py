@@ -17,7 +17,8 @@ import pyarrow.compute as pc
 
 from gmd.schema.conventions import grasp_corners
 from gmd.schema.metrics import METRIC_NAMES, METRIC_SPECS
-from gmd.schema.reader import Dataset, ImageRecord, open_dataset
+from gmd.schema.reader import Dataset, ImageRecord, ShardImages, open_dataset
+from gmd.schema.tables import DECISION_STAGES
 
 POSITIVE = (40, 200, 60)
 NEGATIVE = (220, 40, 40)
@@ -276,26 +277,11 @@ def draw_grid(
 
 def _records(ds: Dataset, cells: list[GridCell]) -> list[ImageRecord]:
     """The chosen images with their grasps, reading each shard's tables once."""
-    shards: dict[str, tuple[Any, pa.Table, np.ndarray]] = {}
-    records = []
+    shards: dict[str, ShardImages] = {}
     for cell in cells:
         if cell.shard_id not in shards:
-            grasps = ds.grasps(cell.shard_id)
-            image_ids = grasps.column("image_id").to_numpy()
-            shards[cell.shard_id] = (ds.images_group(cell.shard_id), grasps, image_ids)
-        group, grasps, image_ids = shards[cell.shard_id]
-        records.append(
-            ImageRecord(
-                shard_id=cell.shard_id,
-                image_id=cell.image_id,
-                object_id=cell.object_id,
-                depth=group["depth"][cell.image_id],
-                intrinsics=group["intrinsics"][cell.image_id],
-                extrinsics=group["extrinsics"][cell.image_id],
-                grasps=grasps.filter(pa.array(image_ids == cell.image_id)),
-            )
-        )
-    return records
+            shards[cell.shard_id] = ds.shard_images(cell.shard_id)
+    return [shards[cell.shard_id].record(cell.image_id) for cell in cells]
 
 
 def _caption_font():
@@ -317,8 +303,6 @@ def _fit(draw, text: str, font, width: int) -> str:
     return "..." + text
 
 
-# Decision stages in pipeline order (schema/README.md, grasps.parquet `stage`).
-STAGES = ("provisional", "coarse", "fine")
 # Above this many objects one bar per object is unreadable: plot their distribution instead.
 MAX_OBJECT_BARS = 60
 PLOT_FILES = ("label_balance.png", "grasps_per_object.png", "metric_distributions.png")
@@ -342,7 +326,7 @@ def _summarise(ds: Dataset) -> tuple[dict[str, Any], pa.Table]:
     labels = grasps.column("label").to_numpy()
     stages = pc.cast(grasps.column("stage"), pa.string()).to_numpy(zero_copy_only=False)
     present = set(stages.tolist())
-    order = [s for s in STAGES if s in present] + sorted(present - set(STAGES))
+    order = [s for s in DECISION_STAGES if s in present] + sorted(present - set(DECISION_STAGES))
     objects = ds.objects()
     object_ids = objects.column("object_id").to_pylist()
     # Counted by bincount over object rows, not by a mask per object: a corpus has
@@ -564,10 +548,13 @@ def _plot_metrics(figure, summary: dict[str, Any], grasps: pa.Table):
                 continue
             # Each label normalised to its own values: coarse negatives often lack a
             # metric, so raw counts would compare the pipeline, not the grasps.
+            # One filled outline per histogram, not a rectangle per bar: 36 panels of
+            # bars took seconds to lay out and draw.
             ax.hist(
                 np.clip(mine, edges[0], edges[-1]),
                 edges,
                 weights=np.full(len(mine), 1 / len(mine)),
+                histtype="stepfilled",
                 color=_rgb(color),
                 alpha=0.5,
                 label=f"{key[:3]} n={len(mine)}",
@@ -583,7 +570,10 @@ def _plot_metrics(figure, summary: dict[str, Any], grasps: pa.Table):
     )
     note = "skipped, no values: " + ", ".join(skipped) if skipped else "no metric skipped"
     figure.text(0.01, 0.005, note, fontsize=7, va="bottom", wrap=True)
-    # Room in inches, not a fraction, for two lines of skipped names under any figure height.
+    # Fixed margins in inches rather than tight_layout, which measured every tick label of
+    # 36 panels (seconds); room for the title above and two lines of skipped names below.
     height = figure.get_figheight()
-    figure.tight_layout(rect=(0, 0.4 / height, 1, 1 - 0.35 / height))
+    figure.subplots_adjust(
+        left=0.03, right=0.99, bottom=0.75 / height, top=1 - 0.6 / height, wspace=0.3, hspace=0.75
+    )
     return figure

@@ -125,26 +125,68 @@ class Dataset:
     def __len__(self) -> int:
         return self.counts.get("images", 0)
 
+    def shard_images(self, shard_id: str) -> ShardImages:
+        """A committed shard's images with their grasps (its tables read once)."""
+        return ShardImages(self, shard_id)
+
     def iter_images(self) -> Iterator[ImageRecord]:
         """Every image of every committed shard, with its grasps, in shard order."""
         for shard_id in self.shard_ids:
-            group = self.images_group(shard_id)
-            objects = self.objects(shard_id).column("object_id").to_pylist()
-            grasps = self.grasps(shard_id)
-            image_ids = grasps.column("image_id").to_numpy()
-            object_index = group["object_index"][...]
-            intrinsics = group["intrinsics"][...]
-            extrinsics = group["extrinsics"][...]
-            for image_id in range(group["depth"].shape[0]):
-                yield ImageRecord(
-                    shard_id=shard_id,
-                    image_id=image_id,
-                    object_id=objects[object_index[image_id]],
-                    depth=group["depth"][image_id],
-                    intrinsics=intrinsics[image_id],
-                    extrinsics=extrinsics[image_id],
-                    grasps=grasps.filter(pa.array(image_ids == image_id)),
-                )
+            images = self.shard_images(shard_id)
+            for image_id in range(len(images)):
+                yield images.record(image_id)
+
+
+class ShardImages:
+    """The images of one committed shard, each with its rows of grasps.parquet.
+
+    The one place an image and its grasps are put together: the reader, the training loader,
+    the previews and the API's pages all build their records here. The shard's tables and
+    small arrays are read once; depth images are read one at a time, when asked for.
+
+    Parameters
+    ----------
+    dataset : Dataset
+    shard_id : str, a committed shard
+    """
+
+    def __init__(self, dataset: Dataset, shard_id: str):
+        self.shard_id = shard_id
+        self.group = dataset.images_group(shard_id)
+        self.grasps = dataset.grasps(shard_id)
+        self.object_ids = dataset.objects(shard_id).column("object_id").to_pylist()
+        self.object_index = self.group["object_index"][...]
+        self.intrinsics = self.group["intrinsics"][...]
+        self.extrinsics = self.group["extrinsics"][...]
+        # Rows of each image, in file order: a stable sort by image id, then one slice each.
+        image_ids = self.grasps.column("image_id").to_numpy()
+        self._order = np.argsort(image_ids, kind="stable")
+        self._starts = np.searchsorted(image_ids[self._order], np.arange(len(self) + 1))
+
+    def __len__(self) -> int:
+        return int(self.group["depth"].shape[0])
+
+    def object_id(self, image_id: int) -> str:
+        return self.object_ids[int(self.object_index[image_id])]
+
+    def rows(self, image_id: int) -> pa.Table:
+        """The image's rows of grasps.parquet (none for an image without grasps)."""
+        start, stop = self._starts[image_id], self._starts[image_id + 1]
+        return self.grasps.take(self._order[start:stop])
+
+    def record(self, image_id: int) -> ImageRecord:
+        """The image ``image_id`` (0 to len - 1) with its grasps."""
+        if not 0 <= image_id < len(self):
+            raise IndexError(f"shard {self.shard_id} has no image {image_id}")
+        return ImageRecord(
+            shard_id=self.shard_id,
+            image_id=image_id,
+            object_id=self.object_id(image_id),
+            depth=self.group["depth"][image_id],
+            intrinsics=self.intrinsics[image_id],
+            extrinsics=self.extrinsics[image_id],
+            grasps=self.rows(image_id),
+        )
 
 
 def open_dataset(url: str, storage_options: dict[str, Any] | None = None) -> Dataset:

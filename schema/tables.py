@@ -1,20 +1,28 @@
-"""Arrow schemas of grasps.parquet and objects.parquet, declared, never inferred.
+"""Arrow schemas of grasps.parquet and objects.parquet, declared, never inferred, and the
+one place their tables are built.
 
 Every field carries its unit and meaning in the field metadata; the schema version is in
-the schema metadata of every file, so a reader can check what it opens.
+the schema metadata of every file, so a reader can check what it opens. ``grasp_table`` and
+``object_table`` apply the format's rules (NaN is "not computed" in memory and a null on
+disk, ``stage`` is dictionary-encoded, columns in schema order), so writers pass their
+tables through unchanged.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
 import pyarrow as pa
 
-from gmd.schema.metrics import METRIC_SPECS
+from gmd.schema.metrics import METRIC_NAMES, METRIC_SPECS
 
 SCHEMA_VERSION = "1.1"  # 1.1: objects.cpu_seconds
 
 # Stages that decide a label. ``provisional`` is the force-closure-and-sim-success rule
 # used until a trained evaluator labels; ``coarse`` and ``fine`` are the evaluator's stages.
-STAGES = ("provisional", "coarse", "fine")
+DECISION_STAGES = ("provisional", "coarse", "fine")
 OBJECT_STATUSES = ("ok", "failed")
 
 
@@ -37,7 +45,12 @@ _GRASP_FIELDS = [
     _field("phi", pa.float64(), "rad", "grasp axis from world +x towards +y, in [-pi/2, pi/2)"),
     _field("width", pa.float64(), "m", "opening: contact distance where found, else maximum"),
     _field("label", pa.int8(), "", "1 = feasible grasp, 0 = not"),
-    _field("stage", pa.dictionary(pa.int8(), pa.string()), "", "what decided: " + "/".join(STAGES)),
+    _field(
+        "stage",
+        pa.dictionary(pa.int8(), pa.string()),
+        "",
+        "what decided: " + "/".join(DECISION_STAGES),
+    ),
     _field("p_xgb", pa.float32(), "", "fine model XGBoost probability", nullable=True),
     _field("p_svm", pa.float32(), "", "fine model SVM probability", nullable=True),
 ]
@@ -78,3 +91,39 @@ OBJECTS_SCHEMA = pa.schema(
     ],
     metadata={"schema_version": SCHEMA_VERSION, "table": "objects"},
 )
+
+# Columns stored with nulls where the in-memory value is NaN ("not computed").
+_NULLABLE_FLOATS = frozenset((*METRIC_NAMES, "p_xgb", "p_svm"))
+
+
+def grasp_table(columns: Mapping[str, np.ndarray]) -> pa.Table:
+    """grasps.parquet rows from in-memory columns, in ``GRASPS_SCHEMA``.
+
+    Parameters
+    ----------
+    columns : one (n,) array per field of the schema (any order); metrics and fine
+        probabilities NaN where not computed, ``stage`` as strings
+    """
+    missing = [name for name in GRASPS_SCHEMA.names if name not in columns]
+    if missing:
+        raise ValueError(f"grasp rows lack the columns {', '.join(missing)}")
+    arrays = []
+    for schema_field in GRASPS_SCHEMA:
+        name, values = schema_field.name, columns[schema_field.name]
+        if name == "stage":
+            array = pa.array(np.asarray(values).astype(str)).dictionary_encode()
+            arrays.append(array.cast(schema_field.type))
+        elif name in _NULLABLE_FLOATS:
+            values = np.asarray(values, np.float64)
+            arrays.append(pa.array(values, schema_field.type, mask=np.isnan(values)))
+        else:
+            arrays.append(pa.array(values).cast(schema_field.type))
+    return pa.Table.from_arrays(arrays, schema=GRASPS_SCHEMA)
+
+
+def object_table(rows: Sequence[Mapping[str, Any]]) -> pa.Table:
+    """objects.parquet rows in ``OBJECTS_SCHEMA``, one per object; absent keys are null."""
+    return pa.Table.from_pylist(
+        [{name: row.get(name) for name in OBJECTS_SCHEMA.names} for row in rows],
+        schema=OBJECTS_SCHEMA,
+    )

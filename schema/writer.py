@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import datetime as dt
 import fcntl
-import hashlib
 import json
 import os
 import shutil
@@ -23,28 +22,12 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from gmd.schema.files import atomic_write_json, sha256_file, sha256_tree
 from gmd.schema.tables import GRASPS_SCHEMA, OBJECTS_SCHEMA, SCHEMA_VERSION
 
 MANIFEST = "manifest.json"
 SHARDS = "shards"
 TEMP_PREFIX = ".tmp-"
-
-
-def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def sha256_tree(root: Path) -> str:
-    """Hash of a directory: its relative file names and their contents, in sorted order."""
-    digest = hashlib.sha256()
-    for path in sorted(p for p in root.rglob("*") if p.is_file()):
-        digest.update(path.relative_to(root).as_posix().encode())
-        digest.update(sha256_file(path).encode())
-    return digest.hexdigest()
 
 
 SHARD_FILES = ("images.zarr", "grasps.parquet", "objects.parquet")
@@ -57,15 +40,6 @@ def _checksum(path: Path) -> str:
 def shard_checksums(shard_dir: Path) -> dict[str, str]:
     """sha256 of each file of a shard, the zarr store hashed as one tree."""
     return {name: _checksum(shard_dir / name) for name in SHARD_FILES}
-
-
-def _atomic_write_json(path: Path, payload: dict[str, Any]) -> None:
-    temp = path.with_name(f"{path.name}.{uuid.uuid4().hex}.tmp")
-    with open(temp, "w") as handle:
-        json.dump(payload, handle, indent=2, sort_keys=True)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(temp, path)
 
 
 @contextlib.contextmanager
@@ -111,7 +85,7 @@ def create_dataset(
             "evaluator": evaluator,
             "shards": {},
         }
-        _atomic_write_json(root / MANIFEST, manifest)
+        atomic_write_json(root / MANIFEST, manifest, sort_keys=True)
         return manifest
 
 
@@ -139,8 +113,15 @@ def write_shard_files(
     intrinsics : (n, 3, 3) float64, pixels
     extrinsics : (n, 4, 4) float64, world-to-camera, OpenCV convention
     object_index : (n,) int32, row of objects.parquet each image shows
-    grasps, objects : tables in GRASPS_SCHEMA and OBJECTS_SCHEMA
+    grasps, objects : tables in GRASPS_SCHEMA and OBJECTS_SCHEMA, as ``grasp_table`` and
+        ``object_table`` build them
     """
+    for table, schema in ((grasps, GRASPS_SCHEMA), (objects, OBJECTS_SCHEMA)):
+        if not table.schema.equals(schema, check_metadata=True):
+            raise ValueError(
+                f"a shard's {schema.metadata[b'table'].decode()} table must be in "
+                "its schema: build it with gmd.schema.tables"
+            )
     import zarr
     from zarr.codecs import BloscCodec
 
@@ -163,8 +144,8 @@ def write_shard_files(
         )
         if n:
             array[...] = values
-    pq.write_table(grasps.cast(GRASPS_SCHEMA), shard_dir / "grasps.parquet")
-    pq.write_table(objects.cast(OBJECTS_SCHEMA), shard_dir / "objects.parquet")
+    pq.write_table(grasps, shard_dir / "grasps.parquet")
+    pq.write_table(objects, shard_dir / "objects.parquet")
 
 
 def commit_shard(
@@ -192,7 +173,7 @@ def commit_shard(
             "sha256": checksums,
             "committed": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
         }
-        _atomic_write_json(root / MANIFEST, manifest)
+        atomic_write_json(root / MANIFEST, manifest, sort_keys=True)
     return True
 
 
@@ -227,7 +208,7 @@ def withdraw_shard(root: str | os.PathLike, shard_id: str) -> dict[str, Any] | N
         entry = manifest["shards"].pop(shard_id, None)
         if entry is None:
             return None
-        _atomic_write_json(root / MANIFEST, manifest)
+        atomic_write_json(root / MANIFEST, manifest, sort_keys=True)
         final = root / SHARDS / shard_id
         if final.exists():
             # A temporary name first, so a crash here leaves what remove_stale_temps clears.
