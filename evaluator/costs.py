@@ -8,11 +8,10 @@ manifest.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
+from gmd.schema.files import atomic_write_json
 from gmd.schema.metrics import GROUP_SPECS
 
 
@@ -45,10 +44,4 @@ def write_group_costs(report: dict[str, Any], path: str | Path) -> Path:
         "measured": {k: report[k] for k in ("date", "machine", "ray_backend", "command")},
         "objects": [row["object"] for row in report["objects"]],
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp = tempfile.mkstemp(dir=path.parent, prefix=".group_costs-")
-    with os.fdopen(handle, "w") as out:
-        json.dump(payload, out, indent=2)
-        out.write("\n")
-    os.replace(temp, path)
-    return path
+    return atomic_write_json(path, payload)

@@ -94,15 +94,6 @@ def reference_labels(metrics: dict[str, np.ndarray]) -> tuple[np.ndarray, np.nda
     return labels, strata
 
 
-def stratified_pick(strata: np.ndarray, per_stratum: dict[str, int], rng) -> np.ndarray:
-    """Indices with at most ``per_stratum[s]`` rows of each stratum, drawn with ``rng``."""
-    chosen = []
-    for stratum, size in per_stratum.items():
-        rows = np.flatnonzero(strata == stratum)
-        chosen.append(rng.choice(rows, size=min(size, len(rows)), replace=False))
-    return np.sort(np.concatenate(chosen).astype(np.int64)) if chosen else np.zeros(0, np.int64)
-
-
 # -- files -------------------------------------------------------------------------------------
 
 

@@ -7,9 +7,15 @@ data it learnt from; the thresholds are stored with the evaluator.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
+from sklearn.base import BaseEstimator, ClassifierMixin
+from sklearn.model_selection import StratifiedKFold, cross_val_predict
+from sklearn.utils.multiclass import check_classification_targets, type_of_target
+from sklearn.utils.validation import check_is_fitted, validate_data
+
+# Out-of-fold thresholds need folds whose training part still holds three grasps of each
+# label, as the SVM's own three-fold calibration does.
+MIN_PER_LABEL = 4
 
 
 def _xgb(seed: int):
@@ -61,33 +67,95 @@ def precision_threshold(y: np.ndarray, scores: np.ndarray, target: float) -> flo
     return float(s[np.flatnonzero(last_of_run)[np.argmax(precision[last_of_run])]])
 
 
-@dataclass
-class FineModel:
-    """Two probabilistic classifiers over the metric vector and their acceptance thresholds."""
+def _towards_half(p: np.ndarray, threshold: float) -> np.ndarray:
+    """``p`` mapped monotonically onto [0, 1] with ``threshold`` at 0.5."""
+    low = p / (2 * threshold) if threshold > 0 else np.ones_like(p)
+    high = 0.5 + (p - threshold) / (2 * (1 - threshold)) if threshold < 1 else np.ones_like(p)
+    return np.clip(np.where(p < threshold, low, high), 0.0, 1.0)
 
-    xgb: object
-    svm: object
-    xgb_threshold: float
-    svm_threshold: float
 
-    @classmethod
-    def fit(cls, X: np.ndarray, y: np.ndarray, target_precision: float = 0.95, seed: int = 0):
-        from sklearn.model_selection import StratifiedKFold, cross_val_predict
+class FineModel(ClassifierMixin, BaseEstimator):
+    """Two probabilistic classifiers over the metric vector that must both accept.
 
-        y = np.asarray(y, np.int64)
+    Parameters
+    ----------
+    target_precision : float, out-of-fold precision each model's threshold must reach
+    seed : int, the models' and the folds' random state
+
+    Attributes
+    ----------
+    xgb_ : fitted XGBClassifier
+    svm_ : fitted scikit-learn pipeline (imputer, scaler, calibrated SVC)
+    xgb_threshold_, svm_threshold_ : float, acceptance thresholds on their probabilities
+    classes_ : (2,) the labels, 0 and 1
+    """
+
+    def __init__(self, target_precision: float = 0.95, seed: int = 0):
+        self.target_precision = target_precision
+        self.seed = seed
+
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.input_tags.allow_nan = True
+        tags.classifier_tags.multi_class = False
+        return tags
+
+    def fit(self, X, y):
+        X, y = validate_data(self, X, y, ensure_all_finite="allow-nan", dtype=np.float64)
+        check_classification_targets(y)
+        kind = type_of_target(y, input_name="y", raise_unknown=True)
+        if kind != "binary":
+            raise ValueError(
+                f"Only binary classification is supported. The type of the target is {kind}."
+            )
+        self.classes_, encoded = np.unique(y, return_inverse=True)
+        if len(self.classes_) < 2:
+            raise ValueError("the fine model needs grasps of both labels; got 1 class")
+        fewest = int(np.bincount(encoded).min())
+        if fewest < MIN_PER_LABEL:
+            raise ValueError(
+                f"the fine model needs at least {MIN_PER_LABEL} grasps of each label to choose "
+                f"its thresholds out of fold; got {fewest} of one"
+            )
         folds = StratifiedKFold(
-            n_splits=min(5, int(np.bincount(y).min())), shuffle=True, random_state=seed
+            n_splits=min(5, fewest),
+            shuffle=True,
+            random_state=self.seed,
         )
         thresholds = []
         for make in (_xgb, _svm):
-            oof = cross_val_predict(make(seed), X, y, cv=folds, method="predict_proba")[:, 1]
-            thresholds.append(precision_threshold(y, oof, target_precision))
-        return cls(_xgb(seed).fit(X, y), _svm(seed).fit(X, y), *thresholds)
+            oof = cross_val_predict(make(self.seed), X, encoded, cv=folds, method="predict_proba")
+            thresholds.append(precision_threshold(encoded, oof[:, 1], self.target_precision))
+        self.xgb_threshold_, self.svm_threshold_ = thresholds
+        self.xgb_ = _xgb(self.seed).fit(X, encoded)
+        self.svm_ = _svm(self.seed).fit(X, encoded)
+        return self
 
-    def probabilities(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def model_probabilities(self, X) -> tuple[np.ndarray, np.ndarray]:
+        """Each model's probability of the positive class: ``(p_xgb, p_svm)``, (n,) each."""
+        check_is_fitted(self, "xgb_")
+        X = np.asarray(X, np.float64)
         if len(X) == 0:
             return np.zeros(0), np.zeros(0)
-        return self.xgb.predict_proba(X)[:, 1], self.svm.predict_proba(X)[:, 1]
+        return self.xgb_.predict_proba(X)[:, 1], self.svm_.predict_proba(X)[:, 1]
 
     def accept(self, p_xgb: np.ndarray, p_svm: np.ndarray) -> np.ndarray:
-        return (p_xgb >= self.xgb_threshold) & (p_svm >= self.svm_threshold)
+        """(n,) bool, both models at or above their thresholds."""
+        return (p_xgb >= self.xgb_threshold_) & (p_svm >= self.svm_threshold_)
+
+    def predict_proba(self, X) -> np.ndarray:
+        """(n, 2): the more doubtful model's probability, each model's rescaled so that its
+        threshold sits at 0.5. So ``predict`` is exactly ``predict_proba(X)[:, 1] >= 0.5``,
+        and the score rises with either model's confidence."""
+        check_is_fitted(self, "xgb_")
+        X = validate_data(self, X, reset=False, ensure_all_finite="allow-nan", dtype=np.float64)
+        p_xgb, p_svm = self.model_probabilities(X)
+        joint = np.minimum(
+            _towards_half(p_xgb, self.xgb_threshold_), _towards_half(p_svm, self.svm_threshold_)
+        )
+        return np.column_stack([1.0 - joint, joint])
+
+    def predict(self, X) -> np.ndarray:
+        check_is_fitted(self, "xgb_")
+        X = validate_data(self, X, reset=False, ensure_all_finite="allow-nan", dtype=np.float64)
+        return self.classes_[self.accept(*self.model_probabilities(X)).astype(np.int64)]

@@ -3,7 +3,8 @@ the candidates standing at a node that asks for it.
 
 The engine knows nothing of how metrics are computed: it is handed ``metric_values(group,
 indices) -> {metric: (len(indices),) array}``, which the worker pipeline backs with its
-``MetricStore`` (computing the group there only where it is missing).
+``MetricStore`` (computing the group there only where it is missing). ``Evaluator.decide``
+drives it; nothing else needs to.
 """
 
 from __future__ import annotations
@@ -27,14 +28,19 @@ class LazyResult:
     ----------
     leaf : (n,) int64, the tree node each candidate reached
     label : (n,) the tree's class at that leaf
-    requested : Counter group -> distinct candidates the group was asked for
+    asked : dict group -> (n,) bool, the candidates the group was asked for
     exhaustive : int, group computations of computing every group for every candidate
     """
 
     leaf: np.ndarray
     label: np.ndarray
-    requested: Counter = field(default_factory=Counter)
+    asked: dict[str, np.ndarray] = field(default_factory=dict)
     exhaustive: int = 0
+
+    @property
+    def requested(self) -> Counter[str]:
+        """Group -> distinct candidates the group was asked for."""
+        return Counter({group: int(seen.sum()) for group, seen in self.asked.items()})
 
     @property
     def saved(self) -> int:
@@ -81,10 +87,9 @@ def walk(
                 next_frontier[int(nodes["left"][node])] = part[goes_left]
                 next_frontier[int(nodes["right"][node])] = part[~goes_left]
         frontier = next_frontier
-    requested = Counter({group: int(seen.sum()) for group, seen in asked.items()})
     return LazyResult(
         leaf=leaf,
         label=tree.classes_[tree.leaf_class_[leaf]],
-        requested=requested,
+        asked=asked,
         exhaustive=n_candidates * len(set(feature_groups)),
     )

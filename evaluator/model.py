@@ -1,4 +1,9 @@
-"""The two-stage evaluator, and its directory on disk in safe formats only.
+"""The two-stage evaluator, its lazy decision, and its directory on disk in safe formats only.
+
+``Evaluator`` is a scikit-learn classifier over the 36 metrics: ``fit`` trains the coarse
+cost-sensitive tree (pruned for recall on held-out objects) and the fine model, and
+``decide`` makes the whole two-stage decision over a ``MetricSource``, asking for a metric
+group only for the candidates that need it.
 
 An evaluator directory holds ``manifest.json`` (version, metric list, group costs,
 thresholds, training report, the sha256 of every file and a content hash over them),
@@ -10,21 +15,26 @@ does not list, and never unpickles.
 
 from __future__ import annotations
 
+import datetime
 import hashlib
 import json
 import os
 import shutil
 import tempfile
-from dataclasses import dataclass, field
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from sklearn.base import BaseEstimator, ClassifierMixin
+from sklearn.utils.validation import check_is_fitted
 
+from gmd.evaluator.decision import COARSE, FINE, Decision, MetricSource, as_source
 from gmd.evaluator.fine import FineModel
-from gmd.evaluator.tree import CostSensitiveTreeClassifier
+from gmd.evaluator.lazy import walk
+from gmd.evaluator.tree import LEAF, CostSensitiveTreeClassifier
+from gmd.schema.files import sha256_file
 from gmd.schema.metrics import GROUP_SPECS, METRIC_NAMES, METRIC_TO_GROUP
-from gmd.schema.writer import sha256_file
 
 FORMAT_VERSION = 1
 TREE_FILE, XGB_FILE, SVM_FILE, MANIFEST = (
@@ -59,56 +69,212 @@ def new_tree(group_costs: dict[str, float], omega: float = 1.0, **params):
     )
 
 
-@dataclass
-class Evaluator:
+def hold_out_objects(objects: np.ndarray, fraction: float, seed: int) -> np.ndarray:
+    """(n,) bool, True for the rows of a random ``fraction`` of the objects (at least one,
+    never all), drawn with scikit-learn's ``GroupShuffleSplit``."""
+    from sklearn.model_selection import GroupShuffleSplit
+
+    n_objects = len(np.unique(objects))
+    if n_objects < 2:
+        raise ValueError("holding objects out needs at least two objects")
+    count = min(n_objects - 1, max(1, round(fraction * n_objects)))
+    split = GroupShuffleSplit(n_splits=1, test_size=count, random_state=seed)
+    _, held = next(split.split(np.zeros(len(objects)), groups=objects))
+    mask = np.zeros(len(objects), bool)
+    mask[held] = True
+    return mask
+
+
+def classification_scores(y: np.ndarray, predicted: np.ndarray) -> dict[str, float]:
+    y, predicted = np.asarray(y) == 1, np.asarray(predicted) == 1
+    tp = int(np.sum(y & predicted))
+    return {
+        "accuracy": float(np.mean(y == predicted)),
+        "precision": tp / max(int(predicted.sum()), 1),
+        "recall": tp / max(int(y.sum()), 1),
+        "n": len(y),
+    }
+
+
+class Evaluator(ClassifierMixin, BaseEstimator):
     """Coarse cost-sensitive tree, then XGBoost and SVM that must both accept.
+
+    Parameters
+    ----------
+    group_costs : dict group -> seconds per candidate (``gmd bench metrics``)
+    omega : float, the tree's cost penalty weight (0 = plain C4.5)
+    target_recall : float, held-out recall the coarse tree is pruned to
+    target_precision : float, out-of-fold precision of each fine model's threshold
+    max_depth, min_samples_leaf : int, the tree's size
+    prune_fraction : float, share of the objects held out for pruning
+    seed : int
 
     Attributes
     ----------
-    tree : CostSensitiveTreeClassifier, fitted and pruned for recall; class 1 = positive
-    fine : FineModel
-    group_costs : dict group -> seconds per candidate the tree was trained with
-    report : dict, the training report
+    tree_ : CostSensitiveTreeClassifier, fitted and pruned for recall; class 1 = positive
+    fine_ : FineModel
+    report_ : dict, the training report
+    evaluator_id_, content_hash_ : str, identity once saved or loaded ("unsaved", "")
     """
 
-    tree: CostSensitiveTreeClassifier
-    fine: FineModel
-    group_costs: dict[str, float]
-    report: dict[str, Any] = field(default_factory=dict)
-    evaluator_id: str = "unsaved"
-    content_hash: str = ""
+    def __init__(
+        self,
+        group_costs: dict[str, float] | None = None,
+        omega: float = 0.5,
+        target_recall: float = 0.99,
+        target_precision: float = 0.95,
+        max_depth: int = 8,
+        min_samples_leaf: int = 5,
+        prune_fraction: float = 0.25,
+        seed: int = 0,
+    ):
+        self.group_costs = group_costs
+        self.omega = omega
+        self.target_recall = target_recall
+        self.target_precision = target_precision
+        self.max_depth = max_depth
+        self.min_samples_leaf = min_samples_leaf
+        self.prune_fraction = prune_fraction
+        self.seed = seed
+
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.input_tags.allow_nan = True
+        return tags
+
+    # -- training ------------------------------------------------------------------------
+
+    def fit(self, X, y, groups=None):
+        """Fit the coarse tree, prune it for recall on held-out objects, fit the fine model.
+
+        Parameters
+        ----------
+        X : (n, 36) float64, metric vectors in registry order, NaN where undefined
+        y : (n,) 0/1 labels
+        groups : (n,) object ids; pruning holds whole objects out (default: every row is
+            its own object)
+        """
+        X = np.asarray(X, np.float64)
+        y = np.asarray(y).astype(np.int64)
+        objects = np.arange(len(y)) if groups is None else np.asarray(groups, dtype=object)
+        if X.ndim != 2 or X.shape[1] != len(METRIC_NAMES):
+            raise ValueError(f"the evaluator learns from (n, {len(METRIC_NAMES)}) metric vectors")
+        if len(np.unique(y)) < 2:
+            raise ValueError("the expert set needs both positive and negative grasps")
+        if len(np.unique(objects)) < 2:
+            raise ValueError("the expert set needs grasps of at least two objects")
+        costs = dict(self.group_costs or {})
+        held = hold_out_objects(objects, self.prune_fraction, self.seed)
+        if len(np.unique(y[~held])) < 2 or not (y[held] == 1).any():
+            held = np.zeros(len(y), bool)  # too few objects to hold some out: prune on training
+            prune_rows = slice(None)
+        else:
+            prune_rows = held
+        tree = new_tree(
+            costs, self.omega, max_depth=self.max_depth, min_samples_leaf=self.min_samples_leaf
+        )
+        tree.fit(X[~held], y[~held])
+        tree.prune_for_recall(X[prune_rows], y[prune_rows], self.target_recall)
+        # The fine model learns from every expert grasp, not only those the coarse stage
+        # passes: exhaustive runs and `gmd bench lazy` judge it on every candidate, and a
+        # model that never saw the easy negatives accepts some of them.
+        fine = FineModel(self.target_precision, self.seed).fit(X, y)
+        self.tree_, self.fine_, self.classes_ = tree, fine, np.array([0, 1])
+        self.n_features_in_ = X.shape[1]
+        self.evaluator_id_, self.content_hash_ = "unsaved", ""
+        passed = self.coarse(X)
+        reachable = _reachable(tree.tree_)
+        used = sorted(
+            {tree.feature_groups_[f] for f in tree.tree_["feature"][reachable] if f != LEAF}
+        )
+        self.report_ = {
+            "trained": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+            "rows": int(len(y)),
+            "positives": int(y.sum()),
+            "objects": int(len(np.unique(objects))),
+            "pruning_objects": int(len(np.unique(objects[held]))),
+            "omega": self.omega,
+            "target_recall": self.target_recall,
+            "pruning_recall": tree.recall_,
+            "leaves_turned_positive": tree.pruned_leaves_,
+            "tree_nodes": int(len(reachable)),
+            "groups_in_tree": used,
+            "coarse_pass_rate": float(passed.mean()),
+            "target_precision": self.target_precision,
+            "fine_training_rows": int(len(y)),
+            "training_scores": {
+                "coarse": classification_scores(y, passed),
+                "fine": classification_scores(y, self.decide(X).label),
+            },
+        }
+        return self
+
+    # -- deciding ------------------------------------------------------------------------
 
     def coarse(self, X: np.ndarray) -> np.ndarray:
         """(n,) bool, the coarse stage's verdict on full metric vectors (n, 36)."""
-        return self.tree.predict(X) == 1
+        check_is_fitted(self, "tree_")
+        return self.tree_.predict(X) == 1
 
-    def decide(self, X: np.ndarray) -> dict[str, np.ndarray]:
-        """Both stages on full metric vectors: label, stage and the fine probabilities."""
-        coarse = self.coarse(X)
-        p_xgb = np.full(len(X), np.nan)
-        p_svm = np.full(len(X), np.nan)
-        rows = np.flatnonzero(coarse)
-        p_xgb[rows], p_svm[rows] = self.fine.probabilities(X[rows])
-        accepted = np.zeros(len(X), bool)
-        accepted[rows] = self.fine.accept(p_xgb[rows], p_svm[rows])
-        return {
-            "label": accepted.astype(np.int8),
-            "stage": np.where(coarse, "fine", "coarse").astype(object),
-            "p_xgb": p_xgb,
-            "p_svm": p_svm,
-        }
+    def decide(self, metrics: MetricSource | np.ndarray) -> Decision:
+        """Both stages over a metric source, or over known metric vectors (n, 36).
+
+        The candidates walk the coarse tree level by level and a metric group is asked for
+        only where a node needs it; the candidates the tree passes get every metric (the
+        supplementary fill-in) and are judged by the fine model.
+        """
+        check_is_fitted(self, "tree_")
+        source = as_source(metrics)
+        n = len(source)
+        walked = walk(self.tree_, list(METRIC_NAMES), FEATURE_GROUPS, n, source.group_values)
+        passed = np.flatnonzero(walked.label == 1)
+        p_xgb, p_svm = np.full(n, np.nan), np.full(n, np.nan)
+        p_xgb[passed], p_svm[passed] = self.fine_.model_probabilities(source.complete(passed))
+        label = np.zeros(n, np.int8)
+        label[passed] = self.fine_.accept(p_xgb[passed], p_svm[passed])
+        stage = np.full(n, COARSE, object)
+        stage[passed] = FINE
+        requested = Counter()
+        for group in GROUP_SPECS:
+            asked = walked.asked.get(group, np.zeros(n, bool)).copy()
+            asked[passed] = True
+            if asked.any():
+                requested[group] = int(asked.sum())
+        rejected_by = np.where(label == 1, "", stage).astype(object)
+        return Decision(label, stage, rejected_by, p_xgb, p_svm, requested)
+
+    def predict(self, X) -> np.ndarray:
+        """(n,) 0/1 labels of full metric vectors (n, 36)."""
+        return self.decide(X).label.astype(np.int64)
+
+    def predict_proba(self, X) -> np.ndarray:
+        """(n, 2): 0 for what the coarse tree rejects, else the fine model's joint score
+        (``FineModel.predict_proba``); ``predict`` is the positive column at or above 0.5."""
+        check_is_fitted(self, "tree_")
+        X = np.asarray(X, np.float64)
+        positive = np.zeros(len(X))
+        passed = self.coarse(X)
+        if passed.any():
+            positive[passed] = self.fine_.predict_proba(X[passed])[:, 1]
+        return np.column_stack([1.0 - positive, positive])
+
+    @property
+    def thresholds(self) -> dict[str, float]:
+        """The fine models' acceptance thresholds, by model."""
+        return {"xgb": self.fine_.xgb_threshold_, "svm": self.fine_.svm_threshold_}
 
     # -- persistence -----------------------------------------------------------------------
 
     def save(self, directory: str | Path, evaluator_id: str | None = None) -> Path:
         """Write the evaluator directory atomically (a temporary sibling, then a rename)."""
+        check_is_fitted(self, "tree_")
         directory = Path(directory)
         if directory.exists() and any(directory.iterdir()):
             raise FileExistsError(f"{directory} exists and is not empty")
         directory.parent.mkdir(parents=True, exist_ok=True)
         work = Path(tempfile.mkdtemp(dir=directory.parent, prefix=f".{directory.name}-"))
         try:
-            tree = self.tree
+            tree = self.tree_
             arrays = {k: tree.tree_[k] for k in TREE_ARRAYS}
             np.savez(
                 work / TREE_FILE,
@@ -116,28 +282,25 @@ class Evaluator:
                 classes=np.asarray(tree.classes_, np.int64),
                 **arrays,
             )
-            self.fine.xgb.save_model(work / XGB_FILE)
+            self.fine_.xgb_.save_model(work / XGB_FILE)
             import skops.io
 
-            skops.io.dump(self.fine.svm, work / SVM_FILE)
+            skops.io.dump(self.fine_.svm_, work / SVM_FILE)
             files = {name: sha256_file(work / name) for name in (TREE_FILE, XGB_FILE, SVM_FILE)}
             manifest = {
                 "format_version": FORMAT_VERSION,
                 "evaluator_id": evaluator_id or directory.name,
                 "metric_names": list(METRIC_NAMES),
                 "feature_groups": FEATURE_GROUPS,
-                "group_costs": self.group_costs,
+                "group_costs": dict(self.group_costs or {}),
                 "tree_params": {
                     "omega": tree.omega,
                     "max_depth": tree.max_depth,
                     "min_samples_split": tree.min_samples_split,
                     "min_samples_leaf": tree.min_samples_leaf,
                 },
-                "thresholds": {
-                    "xgb": self.fine.xgb_threshold,
-                    "svm": self.fine.svm_threshold,
-                },
-                "report": self.report,
+                "thresholds": self.thresholds,
+                "report": self.report_,
                 "files": files,
             }
             manifest["content_hash"] = _content_hash(manifest)
@@ -149,41 +312,26 @@ class Evaluator:
         except BaseException:
             shutil.rmtree(work, ignore_errors=True)
             raise
-        self.evaluator_id, self.content_hash = manifest["evaluator_id"], manifest["content_hash"]
+        self.evaluator_id_, self.content_hash_ = manifest["evaluator_id"], manifest["content_hash"]
         return directory
 
     @classmethod
     def load(cls, directory: str | Path) -> Evaluator:
         """Read an evaluator directory, refusing anything its manifest does not vouch for."""
         directory = Path(directory)
-        manifest_path = directory / MANIFEST
-        if not manifest_path.is_file():
-            raise EvaluatorError(f"{directory} is not an evaluator directory (no {MANIFEST})")
-        try:
-            manifest = json.loads(manifest_path.read_text())
-        except (OSError, json.JSONDecodeError) as error:
-            raise EvaluatorError(f"{manifest_path} is not valid JSON: {error}") from error
-        if manifest.get("format_version") != FORMAT_VERSION:
-            raise EvaluatorError(
-                f"{directory}: format version {manifest.get('format_version')!r}, "
-                f"this release reads {FORMAT_VERSION}"
-            )
-        files = manifest.get("files", {})
-        extra = sorted(p.name for p in directory.iterdir() if p.name not in {*files, MANIFEST})
-        if extra:
-            raise EvaluatorError(f"{directory} holds files its manifest does not list: {extra}")
-        for name in (TREE_FILE, XGB_FILE, SVM_FILE):
-            if name not in files:
-                raise EvaluatorError(f"{directory}: the manifest lists no {name}")
-            if sha256_file(directory / name) != files[name]:
-                raise EvaluatorError(f"{directory}/{name} does not match its manifest hash")
-        if _content_hash(manifest) != manifest.get("content_hash"):
-            raise EvaluatorError(f"{directory}: the manifest's content hash does not match")
-        if manifest.get("metric_names") != list(METRIC_NAMES):
-            raise EvaluatorError(f"{directory} was trained on another metric list")
-
+        manifest = _verified_manifest(directory)
+        tree_params = manifest["tree_params"]
+        report = manifest.get("report", {})
+        evaluator = cls(
+            group_costs=dict(manifest["group_costs"]),
+            omega=tree_params["omega"],
+            target_recall=report.get("target_recall", 0.99),
+            target_precision=report.get("target_precision", 0.95),
+            max_depth=tree_params["max_depth"],
+            min_samples_leaf=tree_params["min_samples_leaf"],
+        )
         with np.load(directory / TREE_FILE, allow_pickle=False) as arrays:
-            tree = new_tree(manifest["group_costs"], **manifest["tree_params"])
+            tree = new_tree(manifest["group_costs"], **tree_params)
             tree.tree_ = {k: arrays[k] for k in TREE_ARRAYS}
             tree.leaf_class_ = arrays["leaf_class"]
             tree.classes_ = arrays["classes"]
@@ -195,19 +343,50 @@ class Evaluator:
 
         from xgboost import XGBClassifier
 
-        xgb = XGBClassifier()
-        xgb.load_model(directory / XGB_FILE)
-        svm = _load_svm(directory / SVM_FILE)
-        thresholds = manifest["thresholds"]
-        fine = FineModel(xgb, svm, float(thresholds["xgb"]), float(thresholds["svm"]))
-        return cls(
-            tree,
-            fine,
-            dict(manifest["group_costs"]),
-            manifest.get("report", {}),
-            manifest["evaluator_id"],
-            manifest["content_hash"],
+        fine = FineModel(evaluator.target_precision)
+        fine.xgb_ = XGBClassifier()
+        fine.xgb_.load_model(directory / XGB_FILE)
+        fine.svm_ = _load_svm(directory / SVM_FILE)
+        fine.xgb_threshold_ = float(manifest["thresholds"]["xgb"])
+        fine.svm_threshold_ = float(manifest["thresholds"]["svm"])
+        fine.classes_ = np.array([0, 1])
+        fine.n_features_in_ = len(METRIC_NAMES)
+        evaluator.tree_, evaluator.fine_, evaluator.report_ = tree, fine, report
+        evaluator.classes_ = np.array([0, 1])
+        evaluator.n_features_in_ = len(METRIC_NAMES)
+        evaluator.evaluator_id_ = manifest["evaluator_id"]
+        evaluator.content_hash_ = manifest["content_hash"]
+        return evaluator
+
+
+def _verified_manifest(directory: Path) -> dict[str, Any]:
+    """The manifest of an evaluator directory whose every file matches it."""
+    manifest_path = directory / MANIFEST
+    if not manifest_path.is_file():
+        raise EvaluatorError(f"{directory} is not an evaluator directory (no {MANIFEST})")
+    try:
+        manifest = json.loads(manifest_path.read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise EvaluatorError(f"{manifest_path} is not valid JSON: {error}") from error
+    if manifest.get("format_version") != FORMAT_VERSION:
+        raise EvaluatorError(
+            f"{directory}: format version {manifest.get('format_version')!r}, "
+            f"this release reads {FORMAT_VERSION}"
         )
+    files = manifest.get("files", {})
+    extra = sorted(p.name for p in directory.iterdir() if p.name not in {*files, MANIFEST})
+    if extra:
+        raise EvaluatorError(f"{directory} holds files its manifest does not list: {extra}")
+    for name in (TREE_FILE, XGB_FILE, SVM_FILE):
+        if name not in files:
+            raise EvaluatorError(f"{directory}: the manifest lists no {name}")
+        if sha256_file(directory / name) != files[name]:
+            raise EvaluatorError(f"{directory}/{name} does not match its manifest hash")
+    if _content_hash(manifest) != manifest.get("content_hash"):
+        raise EvaluatorError(f"{directory}: the manifest's content hash does not match")
+    if manifest.get("metric_names") != list(METRIC_NAMES):
+        raise EvaluatorError(f"{directory} was trained on another metric list")
+    return manifest
 
 
 def _load_svm(path: Path):
@@ -223,6 +402,16 @@ def _load_svm(path: Path):
 def _content_hash(manifest: dict[str, Any]) -> str:
     body = {k: v for k, v in manifest.items() if k != "content_hash"}
     return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+
+
+def _reachable(nodes: dict[str, np.ndarray]) -> np.ndarray:
+    seen, todo = [], [0]
+    while todo:
+        node = todo.pop()
+        seen.append(node)
+        if nodes["feature"][node] != LEAF:
+            todo += [int(nodes["left"][node]), int(nodes["right"][node])]
+    return np.array(sorted(seen))
 
 
 def default_evaluator_path() -> Path:

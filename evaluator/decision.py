@@ -1,0 +1,87 @@
+"""What the evaluator decides over, and what it returns.
+
+The evaluator never computes a metric itself: it asks a ``MetricSource`` for a group's
+values on some candidates (the worker pipeline's ``MetricStore``, which computes them where
+missing) or for every metric of some candidates (the fill-in). A ``MatrixSource`` serves
+metric vectors that are already known, such as those a client sends to ``/v1/evaluate``.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from gmd.schema.metrics import METRIC_GROUPS, METRIC_NAMES
+
+COARSE, FINE, PROVISIONAL = "coarse", "fine", "provisional"
+
+
+@runtime_checkable
+class MetricSource(Protocol):
+    """The metrics of ``len(source)`` candidates, computed on demand."""
+
+    def __len__(self) -> int: ...
+
+    def group_values(self, group: str, indices: np.ndarray) -> dict[str, np.ndarray]:
+        """The metrics of ``group`` for ``indices``, each (len(indices),) float64."""
+        ...
+
+    def complete(self, indices: np.ndarray) -> np.ndarray:
+        """(len(indices), 36) float64, every metric of those candidates in registry order."""
+        ...
+
+
+class MatrixSource:
+    """A metric source over known vectors: ``X`` (n, 36) float64, NaN where unknown."""
+
+    def __init__(self, X: np.ndarray):
+        X = np.asarray(X, np.float64)
+        if X.ndim != 2 or X.shape[1] != len(METRIC_NAMES):
+            raise ValueError(f"metric vectors must be (n, {len(METRIC_NAMES)}), got {X.shape}")
+        self.X = X
+        self._columns = {name: i for i, name in enumerate(METRIC_NAMES)}
+
+    def __len__(self) -> int:
+        return len(self.X)
+
+    def group_values(self, group: str, indices: np.ndarray) -> dict[str, np.ndarray]:
+        return {name: self.X[indices, self._columns[name]] for name in METRIC_GROUPS[group]}
+
+    def complete(self, indices: np.ndarray) -> np.ndarray:
+        return self.X[np.asarray(indices, np.int64)]
+
+
+def as_source(metrics: MetricSource | np.ndarray) -> MetricSource:
+    """A metric source for a source or for an (n, 36) matrix of metric vectors."""
+    return metrics if isinstance(metrics, MetricSource) else MatrixSource(metrics)
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The labels of ``n`` candidates and how they were reached.
+
+    Attributes
+    ----------
+    label : (n,) int8, 1 = positive
+    stage : (n,) object, what decided: "coarse" (rejected by the tree), "fine" (passed the
+        tree, then judged by XGBoost and the SVM) or "provisional" (the rule without an
+        evaluator)
+    rejected_by : (n,) object, for each negative the step that rejected it, "coarse" (the
+        cheap screen) or "fine" (the expensive one), which balancing draws from; "" for
+        positives
+    p_xgb, p_svm : (n,) float64, the fine models' probabilities, NaN where not asked
+    requested : Counter group -> distinct candidates the decision asked that group for
+    """
+
+    label: np.ndarray
+    stage: np.ndarray
+    rejected_by: np.ndarray
+    p_xgb: np.ndarray
+    p_svm: np.ndarray
+    requested: Counter[str] = field(default_factory=Counter)
+
+    def __len__(self) -> int:
+        return len(self.label)
