@@ -24,6 +24,9 @@ DEMO_OBJECTS = (
 )
 
 
+DEMO = "demo"  # the corpus name of the bundled demo set
+
+
 class CorpusError(ValueError):
     """The corpus as a whole cannot be used (missing, empty, malformed manifest)."""
 
@@ -120,3 +123,39 @@ def random_objects(first: int, count: int) -> list[CorpusEntry]:
     root = Path(pybullet_data.getDataPath())
     names = (f"random_urdfs/{i:03d}/{i:03d}.urdf" for i in range(first, first + count))
     return [CorpusEntry(name, str(root / name)) for name in names]
+
+
+def locate_corpus(spec: str, root: str | Path | None = None) -> str:
+    """What a corpus name means: ``"demo"``, or the absolute path of a directory or manifest.
+
+    With ``root`` (a server's data root) the path is taken relative to it and must stay
+    inside it; without, relative to the working directory.
+
+    Raises
+    ------
+    CorpusError
+        when the path leaves ``root`` or does not exist below it.
+    """
+    if spec == DEMO:
+        return DEMO
+    if root is None:
+        return str(Path(spec).resolve())
+    root = Path(root).resolve()
+    path = (root / spec).resolve()
+    if not path.is_relative_to(root):
+        raise CorpusError(f"corpus {spec!r} is outside the server's data root")
+    if not path.exists():
+        raise CorpusError(f"no corpus {spec!r} under the data root")
+    return str(path)
+
+
+def open_corpus(
+    spec: str, root: str | Path | None = None, limit: int | None = None
+) -> list[CorpusEntry]:
+    """The entries of the corpus ``spec`` names (see ``locate_corpus``), the first ``limit``.
+
+    The one way the CLI, the API and the coordinator turn a corpus name into objects.
+    """
+    located = locate_corpus(spec, root)
+    entries = demo_corpus() if located == DEMO else discover_corpus(located)
+    return entries if limit is None else entries[: max(limit, 0)]

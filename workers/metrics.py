@@ -2,8 +2,9 @@
 
 Each group of the registry (``gmd.schema.metrics``) has one function here. ``MetricStore``
 runs a group only for the candidates that do not have it yet, after the groups it needs,
-and counts what it computed and how long it took; the evaluator's lazy engine drives it
-through ``MetricStore.compute``.
+and counts what it computed and how long it took. It is the evaluator's ``MetricSource``:
+``Evaluator.decide`` asks it for groups (``group_values``) and for the fill-in
+(``complete``).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from gmd.evaluator.decision import MatrixSource
 from gmd.schema.metrics import GROUP_SPECS, METRIC_GROUPS, METRIC_NAMES, METRIC_TO_GROUP
 from gmd.workers.contacts import ContactResult, compute_contacts
 from gmd.workers.gripper import GripperSpec
@@ -175,10 +177,21 @@ class MetricStore:
         rows = slice(None) if indices is None else np.asarray(indices, np.int64)
         return np.column_stack([self.values[name][rows] for name in METRIC_NAMES])
 
+    # -- the evaluator's MetricSource -----------------------------------------------------
+
     def group_values(self, group: str, indices: np.ndarray) -> dict[str, np.ndarray]:
-        """The lazy engine's callable: compute ``group`` where missing, return its values."""
+        """Compute ``group`` where missing and return its values for ``indices``."""
         self.compute(group, indices)
         return {name: self.values[name][indices] for name in METRIC_GROUPS[group]}
+
+    def complete(self, indices: np.ndarray) -> np.ndarray:
+        """(k, 36): every group for ``indices`` (the evaluator's fill-in), as metric vectors."""
+        self.compute_all(GROUP_SPECS, indices)
+        return self.matrix(indices)
+
+    def known(self) -> MatrixSource:
+        """What is computed so far, as a source that computes nothing more."""
+        return MatrixSource(self.matrix())
 
     def _store(self, indices: np.ndarray, results: dict[str, np.ndarray]) -> None:
         for name, values in results.items():

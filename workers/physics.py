@@ -474,6 +474,8 @@ def _pybullet_to_pose(position, orientation) -> np.ndarray:
     return pose
 
 
+# One world at a time, by hand rather than functools' caches: a world left behind must be
+# disconnected, or its PyBullet client lives on with the process.
 _WORLDS: dict[GripperSpec, PhysicsWorld] = {}
 
 

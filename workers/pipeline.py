@@ -10,29 +10,30 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 import time
 import traceback
 from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from functools import cache
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow as pa
+from pydantic import TypeAdapter, ValidationError
 
-from gmd.evaluator.labelling import COARSE, FINE, balance, provisional_labels
-from gmd.evaluator.lazy import walk
-from gmd.evaluator.model import FEATURE_GROUPS, Evaluator, default_evaluator_path
+from gmd.evaluator.decision import PROVISIONAL, Decision
+from gmd.evaluator.model import Evaluator, default_evaluator_path
+from gmd.evaluator.provisional import ProvisionalRule
 from gmd.schema.conventions import project_grasps, wrap_angle
-from gmd.schema.metrics import GROUP_SPECS, METRIC_NAMES
-from gmd.schema.tables import GRASPS_SCHEMA, OBJECTS_SCHEMA
+from gmd.schema.metrics import METRIC_NAMES
+from gmd.schema.tables import GRASPS_SCHEMA, grasp_table, object_table
 from gmd.schema.writer import new_temp_shard, write_shard_files
+from gmd.workers.balance import balance
 from gmd.workers.contacts import centre_on_contacts, compute_contacts
 from gmd.workers.corpus import CorpusEntry
-from gmd.workers.gripper import GripperSpec
+from gmd.workers.gripper import PRESETS, GripperSpec
 from gmd.workers.meshes import LoadLimits, MeshRejected, load_mesh
 from gmd.workers.metrics import MetricParams, MetricStore, ObjectContext
 from gmd.workers.physics import TrialParams
@@ -41,7 +42,6 @@ from gmd.workers.rendering import CameraParams, renderer_for, sample_cameras
 from gmd.workers.sampling import Candidates, SamplingParams, sample_candidates
 from gmd.workers.sandbox import SandboxLimits, run_sandboxed
 
-PROVISIONAL = "provisional"
 DEFAULT_EVALUATOR = "default"
 
 
@@ -70,29 +70,65 @@ class JobParams:
         return bool(self.groups)
 
     def to_dict(self) -> dict[str, Any]:
-        # JSON has no tuples: every tuple becomes a list, and from_dict turns them back.
-        return json.loads(json.dumps(dataclasses.asdict(self)))
+        """The parameters as JSON values (tuples become lists), for manifests and tasks."""
+        return _JOB_PARAMS.dump_python(self, mode="json")
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> JobParams:
-        parts = {
-            "gripper": GripperSpec,
-            "sampling": SamplingParams,
-            "prepare": PrepareParams,
-            "trial": TrialParams,
-            "camera": CameraParams,
-            "limits": LoadLimits,
-            "metrics": MetricParams,
-        }
+        """Parameters from ``to_dict``'s output, validated.
 
-        def tuples(mapping: dict[str, Any]) -> dict[str, Any]:
-            return {k: tuple(v) if isinstance(v, list) else v for k, v in mapping.items()}
+        Raises
+        ------
+        ValueError
+            naming each invalid parameter and why, in one line.
+        """
+        try:
+            return _JOB_PARAMS.validate_python(values)
+        except ValidationError as error:
+            problems = "; ".join(
+                f"{'.'.join(map(str, e['loc']))}: {e['msg'].removeprefix('Value error, ')}"
+                for e in error.errors()
+            )
+            raise ValueError(f"invalid job parameters: {problems}") from None
 
-        kwargs = tuples({k: v for k, v in values.items() if k not in parts})
-        for name, kind in parts.items():
-            if name in values:
-                kwargs[name] = kind(**tuples(dict(values[name])))
-        return cls(**kwargs)
+    @classmethod
+    def from_options(
+        cls,
+        gripper: str = "default",
+        grid_step: float = SamplingParams.grid_step,
+        angles: int = SamplingParams.n_angles,
+        views: int = CameraParams.n_views,
+        image_size: int = CameraParams.width,
+        target_size: float = PrepareParams.target_size,
+        seed: int = 0,
+        shard_size: int = 4,
+        groups: tuple[str, ...] = (),
+        evaluator: str = DEFAULT_EVALUATOR,
+    ) -> JobParams:
+        """A job from the options a person sets (``gmd run``, ``gmd submit``, ``POST /v1/jobs``).
+
+        Raises
+        ------
+        ValueError
+            for an unknown gripper preset or an invalid density.
+        """
+        if gripper not in PRESETS:
+            raise ValueError(f"unknown gripper {gripper!r}; one of {', '.join(PRESETS)}")
+        return cls(
+            gripper=PRESETS[gripper],
+            sampling=SamplingParams(grid_step=grid_step, n_angles=angles),
+            prepare=PrepareParams(target_size=target_size),
+            camera=dataclasses.replace(
+                CameraParams(), n_views=views, width=image_size, height=image_size
+            ),
+            seed=seed,
+            shard_size=shard_size,
+            groups=tuple(groups),
+            evaluator=evaluator,
+        )
+
+
+_JOB_PARAMS = TypeAdapter(JobParams)
 
 
 @dataclass
@@ -102,27 +138,27 @@ class ObjectResult:
     intrinsics: np.ndarray | None = None
     extrinsics: np.ndarray | None = None
     grasps: dict[str, np.ndarray] | None = None  # columns, rows of all images
-    # Wall seconds per stage (STAGES), for `gmd bench pipeline`; not written to the shard.
+    # Wall seconds per stage (TIMED_STAGES and groups), for `gmd bench pipeline`; not written.
     stage_seconds: Counter[str] = field(default_factory=Counter)
     group_candidates: Counter[str] = field(default_factory=Counter)  # computed per group
 
 
-_EVALUATORS: dict[str, Evaluator] = {}
-
-
 def evaluator_path(name: str) -> Path:
+    """The directory of the evaluator a job names: "default" (shipped) or a path."""
     return default_evaluator_path() if name == DEFAULT_EVALUATOR else Path(name)
 
 
-def evaluator_for(name: str) -> Evaluator:
-    """This process's copy of an evaluator, loaded (and verified) on first use."""
-    if name not in _EVALUATORS:
-        _EVALUATORS[name] = Evaluator.load(evaluator_path(name))
-    return _EVALUATORS[name]
+@cache
+def evaluator_for(name: str) -> Evaluator | ProvisionalRule:
+    """This process's copy of the evaluator a job names, loaded (and verified) on first use;
+    the provisional rule for "provisional"."""
+    if name == PROVISIONAL:
+        return ProvisionalRule()
+    return Evaluator.load(evaluator_path(name))
 
 
-# The stages `stage_seconds` names; metric groups are named by their group (contacts, ...).
-STAGES = ("prepare", "sample", "centre", "evaluator", "balance", "render", "project")
+# The stages `ObjectResult.stage_seconds` times besides the metric groups (contacts, ...).
+TIMED_STAGES = ("prepare", "sample", "centre", "evaluator", "balance", "render", "project")
 
 
 @contextmanager
@@ -253,52 +289,20 @@ def grasps_metrics(
     return MetricStore(_context(entry, params, prepared, grasps))
 
 
-def label_grasps(store: MetricStore, params: JobParams) -> dict[str, np.ndarray]:
-    """Label every candidate of an object: the evaluator, lazily, or the provisional rule.
+def label_grasps(store: MetricStore, params: JobParams) -> Decision:
+    """Label every candidate of an object: the evaluator decides, lazily, over the store.
 
     Groups in ``params.groups`` are computed for every candidate first; the evaluator's
     lazy walk and fill-in then compute only what is still missing, so the labels are the
-    ones a plain job gives.
-
-    Returns
-    -------
-    columns : dict with ``label`` (n,) int8, ``stage`` (n,) object, ``rejected_by`` (n,)
-        object ("coarse"/"fine" for negatives), ``p_xgb`` and ``p_svm`` (n,) float64
+    ones a plain job gives. The provisional rule, in such a run, labels by what was computed
+    and asks for nothing more.
     """
-    n = len(store)
-    evaluator = None if params.evaluator == PROVISIONAL else evaluator_for(params.evaluator)
-    complete = params.exhaustive and set(params.groups) == set(GROUP_SPECS)
+    decider = evaluator_for(params.evaluator)
     if params.exhaustive:
         store.compute_all(params.groups)
-    if evaluator is None:
-        if not params.exhaustive:
-            # Only candidates in force closure can pass the provisional rule.
-            store.compute("trial", np.flatnonzero(store.values["force_closure"] == 1))
-        labels, rejected_by = provisional_labels(store.values)
-        nan = np.full(n, np.nan)
-        return {
-            "label": labels,
-            "stage": np.full(n, PROVISIONAL, object),
-            "rejected_by": rejected_by,
-            "p_xgb": nan,
-            "p_svm": nan.copy(),
-        }
-    if complete:
-        decided = evaluator.decide(store.matrix())
-    else:
-        coarse = walk(evaluator.tree, list(METRIC_NAMES), FEATURE_GROUPS, n, store.group_values)
-        positive = np.flatnonzero(coarse.label == 1)
-        # Supplementary fill-in: coarse positives get all 36 metrics for the fine stage.
-        store.compute_all(GROUP_SPECS, positive)
-        p_xgb, p_svm = np.full(n, np.nan), np.full(n, np.nan)
-        p_xgb[positive], p_svm[positive] = evaluator.fine.probabilities(store.matrix(positive))
-        label = np.zeros(n, np.int8)
-        label[positive] = evaluator.fine.accept(p_xgb[positive], p_svm[positive])
-        stage = np.full(n, COARSE, object)
-        stage[positive] = FINE
-        decided = {"label": label, "stage": stage, "p_xgb": p_xgb, "p_svm": p_svm}
-    decided["rejected_by"] = np.where(decided["label"] == 1, "", decided["stage"]).astype(object)
-    return decided
+        if isinstance(decider, ProvisionalRule):
+            return decider.decide(store.known())
+    return decider.decide(store)
 
 
 def _annotate(
@@ -322,14 +326,14 @@ def _annotate(
     # The evaluator's own time: what labelling took beyond the metric groups it asked for.
     seconds["evaluator"] -= sum(store.seconds.values()) - groups_before
     seconds.update(store.seconds)
-    labels = decided["label"]
+    labels = decided.label
     computed = Counter(store.computed)
     computed["contacts"] = len(found.sampled)  # before centring, outside the store
     with timed(seconds, "balance"):
         if params.exhaustive:
             keep = np.arange(len(candidates))
         else:
-            keep = balance(labels, decided["rejected_by"], rng)
+            keep = balance(labels, decided.rejected_by, rng)
     metrics = store.values
     row.update(
         n_candidates=len(found.sampled),
@@ -361,15 +365,13 @@ def _image_rows(
     candidates: Candidates,
     sampled_id: np.ndarray,
     keep: np.ndarray,
-    decided: dict[str, np.ndarray],
+    decided: Decision,
     metrics: dict[str, np.ndarray],
     intrinsics: np.ndarray,
     extrinsics: np.ndarray,
 ) -> dict[str, np.ndarray]:
     """grasps.parquet columns of the kept grasps, projected into every image."""
     gripper = params.gripper
-    labels = decided["label"]
-
     centers, phis = candidates.centers[keep], candidates.phis[keep]
     widths = np.where(
         metrics["contact_found"][keep] == 1, metrics["grasp_width"][keep], gripper.max_opening
@@ -388,10 +390,10 @@ def _image_rows(
             "z": centers[:, 2],
             "phi": wrap_angle(phis),
             "width": widths,
-            "label": labels[keep],
-            "stage": decided["stage"][keep],
-            "p_xgb": decided["p_xgb"][keep],
-            "p_svm": decided["p_svm"][keep],
+            "label": decided.label[keep],
+            "stage": decided.stage[keep],
+            "p_xgb": decided.p_xgb[keep],
+            "p_svm": decided.p_svm[keep],
             **{name: metrics[name][keep] for name in METRIC_NAMES},
         }
         for key, values in per_image.items():
@@ -450,11 +452,12 @@ def write_results(
         grasp_parts.append(grasps)
         image_offset += n_images
     height, width = params.camera.height, params.camera.width
-    grasp_table = _grasp_table(grasp_parts)
-    object_table = pa.Table.from_pylist(
-        [{name: r.row.get(name) for name in OBJECTS_SCHEMA.names} for r in results],
-        schema=OBJECTS_SCHEMA,
+    grasps = (
+        grasp_table({key: np.concatenate([p[key] for p in grasp_parts]) for key in grasp_parts[0]})
+        if grasp_parts
+        else GRASPS_SCHEMA.empty_table()
     )
+    objects = object_table([r.row for r in results])
     temp_dir = new_temp_shard(dataset_root, shard_id)
     write_shard_files(
         temp_dir,
@@ -462,10 +465,10 @@ def write_results(
         np.concatenate(intrinsics) if intrinsics else np.zeros((0, 3, 3)),
         np.concatenate(extrinsics) if extrinsics else np.zeros((0, 4, 4)),
         np.concatenate(object_index) if object_index else np.zeros(0, np.int32),
-        grasp_table,
-        object_table,
+        grasps,
+        objects,
     )
-    labels = grasp_table.column("label").to_numpy()
+    labels = grasps.column("label").to_numpy()
     counts = {
         "objects": len(results),
         "failed": sum(r.row["status"] == "failed" for r in results),
@@ -476,22 +479,3 @@ def write_results(
         "candidates": sum(r.row.get("n_candidates") or 0 for r in results),
     }
     return temp_dir, counts
-
-
-def _grasp_table(parts: list[dict[str, np.ndarray]]) -> pa.Table:
-    if not parts:
-        return GRASPS_SCHEMA.empty_table()
-    merged = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
-    arrays = []
-    for schema_field in GRASPS_SCHEMA:
-        name = schema_field.name
-        if name == "stage":
-            values = pa.array(merged[name].astype(str)).dictionary_encode().cast(schema_field.type)
-        elif name in METRIC_NAMES or name in ("p_xgb", "p_svm"):
-            # NaN means "not computed" in memory; on disk it is a null, as the format says.
-            column = merged[name]
-            values = pa.array(column, schema_field.type, mask=np.isnan(column))
-        else:
-            values = pa.array(merged[name]).cast(schema_field.type)
-        arrays.append(values)
-    return pa.Table.from_arrays(arrays, schema=GRASPS_SCHEMA)

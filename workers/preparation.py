@@ -60,9 +60,12 @@ class PreparedObject:
     convex_parts: int
 
 
-def default_cache_dir() -> Path:
-    """``$GMD_CACHE_DIR/prepared``, by default ``~/.cache/gmd/prepared``."""
-    return Path(os.environ.get("GMD_CACHE_DIR", Path.home() / ".cache" / "gmd")) / "prepared"
+def default_cache_root() -> Path:
+    """The cache root when none is given: ``$GMD_CACHE_DIR``, by default ``~/.cache/gmd``.
+
+    The one place the variable is read; the service's ``Settings.cache_dir`` defaults to it.
+    """
+    return Path(os.environ.get("GMD_CACHE_DIR", Path.home() / ".cache" / "gmd"))
 
 
 def _cache_key(loaded: LoadedMesh, params: PrepareParams, gripper: GripperSpec) -> str:
@@ -136,7 +139,7 @@ def prepare_object(
 
     from gmd.workers.physics import world_for
 
-    cache_dir = Path(cache_dir) / "prepared" if cache_dir else default_cache_dir()
+    cache_dir = Path(cache_dir or default_cache_root()) / "prepared"
     entry = cache_dir / _cache_key(loaded, params, gripper)
     record_path = entry / "prepared.json"
     if not record_path.exists():

@@ -1,5 +1,5 @@
 """Candidates for the automatic reference expert set: a stratified sample of one object's
-grasps with all 36 metrics, labelled by the conservative protocol of ``gmd.evaluator.expert``.
+grasps with all 36 metrics, labelled by the conservative protocol of ``gmd.evaluator.expert_set``.
 
 Computing every metric for every candidate (exhaustive mode) costs about twenty minutes per
 object here; the protocol only needs enough positives and hard negatives, so it draws a
@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from gmd.evaluator.expert import REFERENCE_ANNOTATOR, reference_labels
+from gmd.evaluator.expert_set import REFERENCE_ANNOTATOR, reference_labels
 from gmd.schema.conventions import wrap_angle
 from gmd.schema.metrics import GROUP_SPECS, METRIC_NAMES
 from gmd.workers.corpus import CorpusEntry

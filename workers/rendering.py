@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
 
@@ -150,11 +151,7 @@ class DepthRenderer:
         self.renderer.delete()
 
 
-_RENDERERS: dict[tuple[int, int], DepthRenderer] = {}
-
-
+@cache
 def renderer_for(width: int, height: int) -> DepthRenderer:
     """This process's renderer for an image size, created on first use."""
-    if (width, height) not in _RENDERERS:
-        _RENDERERS[(width, height)] = DepthRenderer(width, height)
-    return _RENDERERS[(width, height)]
+    return DepthRenderer(width, height)

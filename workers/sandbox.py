@@ -9,10 +9,13 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import resource
 import signal
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
+
+import psutil
 
 from gmd.workers.meshes import MeshRejected
 
@@ -28,10 +31,6 @@ class SandboxFailure(MeshRejected):
 
 
 def _child(connection, function, args, kwargs, memory_bytes: int) -> None:
-    import resource
-
-    import psutil
-
     # The fork inherits the parent's mappings (a Ray worker maps its object store), so the
     # limit is what the child already has plus its budget.
     inherited = psutil.Process().memory_info().vms
