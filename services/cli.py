@@ -1,4 +1,11 @@
-"""The ``gmd`` command line: run jobs, preview datasets, benchmarks, and the evaluator commands."""
+"""The ``gmd`` command line: run and queue jobs, serve, pull, preview, export and verify.
+
+The benchmarks (``gmd.services.bench``) and the evaluator's commands
+(``gmd.services.evaluator_cli``) register their own sub-commands; this module dispatches.
+Settings (job store, data root, cache) come from ``gmd.services.settings``. Each handler
+imports the parts it runs (the pipeline alone takes seconds to import), so that ``gmd
+--help`` and the light commands start at once.
+"""
 
 from __future__ import annotations
 
@@ -6,11 +13,16 @@ import argparse
 import dataclasses
 import json
 import os
+import signal
+import socket
 import sys
 from pathlib import Path
 
+from gmd.services import evaluator_cli
+from gmd.services.bench import commands as bench_commands
+from gmd.services.settings import Settings, load_settings
+
 DEFAULT_OUT = "gmd-dataset"
-DEFAULT_DB = "sqlite:///gmd-jobs.db"
 
 
 def _run_parser(commands) -> None:
@@ -68,13 +80,21 @@ def _queue_parsers(commands) -> None:
     submit.add_argument("corpus", nargs="?", help="directory of meshes/URDFs, or a manifest file")
     submit.add_argument("--demo", action="store_true", help="the bundled demo corpus")
     submit.add_argument("--out", required=True, help="dataset directory (shared storage)")
-    submit.add_argument("--db", default=None, help=f"job store URL (default {DEFAULT_DB})")
+    submit.add_argument(
+        "--db",
+        default=None,
+        help="job store URL (default: $GMD_DATABASE_URL, else sqlite:///gmd-jobs.db)",
+    )
     _add_job_options(submit)
     submit.set_defaults(handler=_cmd_submit)
     coordinator = commands.add_parser(
         "coordinator", help="run queued jobs from the job store on Ray (long-running)"
     )
-    coordinator.add_argument("--db", default=None, help=f"job store URL (default {DEFAULT_DB})")
+    coordinator.add_argument(
+        "--db",
+        default=None,
+        help="job store URL (default: $GMD_DATABASE_URL, else sqlite:///gmd-jobs.db)",
+    )
     coordinator.add_argument("--workers", type=int, default=None, help="local Ray CPUs")
     coordinator.add_argument("--address", default=None, help="existing Ray cluster")
     coordinator.add_argument("--cache-dir", default=None, help="preparation cache")
@@ -97,9 +117,9 @@ def _cmd_serve(args) -> int:
     import uvicorn
 
     from gmd.services.api import create_app
-    from gmd.services.settings import load_settings
 
-    settings = load_settings(args.config)  # fails here, with its message, if incomplete
+    settings = load_settings(args.config)  # fails here, with its message, if invalid
+    settings.check_api_token()
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="info")
     return 0
 
@@ -125,29 +145,34 @@ def _cmd_pull(args) -> int:
     return 0
 
 
-def _store(url: str | None):
+def corpus_spec(args) -> str:
+    """The corpus a command names: ``"demo"`` for ``--demo``, else its CORPUS argument."""
+    if args.demo == bool(args.corpus):
+        raise ValueError("give a CORPUS path or --demo (one of them)")
+    return "demo" if args.demo else args.corpus
+
+
+def _store(settings: Settings, url: str | None):
     from gmd.services.store import JobStore
 
-    store = JobStore(url or os.environ.get("GMD_DATABASE_URL") or DEFAULT_DB)
+    store = JobStore(url or settings.database_url)
     store.migrate()
     return store
 
 
 def _cmd_submit(args) -> int:
     from gmd.services.coordinator import submit_job
+    from gmd.workers.corpus import locate_corpus
 
-    if args.demo == bool(args.corpus):
-        raise ValueError("give a CORPUS path or --demo (one of them)")
-    corpus = "demo" if args.demo else str(Path(args.corpus).resolve())
-    job_id = submit_job(_store(args.db), corpus, args.out, _params_from_args(args), args.limit)
+    settings = load_settings()
+    corpus = locate_corpus(corpus_spec(args))
+    params = _params_from_args(args)
+    job_id = submit_job(_store(settings, args.db), corpus, args.out, params, args.limit)
     print(json.dumps({"job_id": job_id, "state": "queued"}))
     return 0
 
 
 def _cmd_coordinator(args) -> int:
-    import signal
-    import socket
-
     def stop(signum, frame):
         # SIGTERM (docker stop, a pod's shutdown) exits like Ctrl-C: Ray is shut down and
         # the running job stays "running" for the next coordinator to resume.
@@ -156,10 +181,11 @@ def _cmd_coordinator(args) -> int:
     signal.signal(signal.SIGTERM, stop)
     from gmd.services.coordinator import serve_jobs
 
+    settings = load_settings()
     name = f"{socket.gethostname()}:{os.getpid()}"
-    ran = serve_jobs(
-        _store(args.db), name, args.workers, args.address, args.cache_dir, args.poll, args.once
-    )
+    cache_dir = str(args.cache_dir or settings.cache_dir)
+    store = _store(settings, args.db)
+    ran = serve_jobs(store, name, args.workers, args.address, cache_dir, args.poll, args.once)
     print(json.dumps({"coordinator": name, "jobs_run": ran}))
     return 0
 
@@ -204,246 +230,16 @@ def _preview_parser(commands) -> None:
     preview.set_defaults(handler=_cmd_preview)
 
 
-def _bench_parser(commands) -> None:
-    bench = commands.add_parser("bench", help="measure speeds; prints JSON")
-    kinds = bench.add_subparsers(dest="benchmark", required=True)
-    trials = kinds.add_parser(
-        "trials", help="per-core speed of contacts and physics trials on demo objects"
-    )
-    trials.add_argument("--objects", type=int, default=3, help="demo objects (default 3)")
-    trials.add_argument("--trials", type=int, default=200, help="trials timed per object")
-    trials.add_argument("--seed", type=int, default=0)
-    trials.set_defaults(handler=_cmd_bench_trials)
-    metrics = kinds.add_parser(
-        "metrics", help="cost per candidate of each metric group on demo objects"
-    )
-    metrics.add_argument("--objects", type=int, default=3, help="demo objects (default 3)")
-    metrics.add_argument("--seed", type=int, default=0)
-    metrics.add_argument(
-        "--out",
-        default=None,
-        help="where to write the group costs (default: the evaluator's group_costs.json)",
-    )
-    metrics.add_argument("--json", action="store_true", help="print the full JSON report")
-    metrics.set_defaults(handler=_cmd_bench_metrics)
-    lazy = kinds.add_parser(
-        "lazy", help="the lazy evaluator against exhaustive metrics on the same objects"
-    )
-    lazy.add_argument("--objects", type=int, default=3, help="demo objects (default 3)")
-    lazy.add_argument("--grid-step", type=float, default=0.01, help="m (0.01)")
-    lazy.add_argument("--angles", type=int, default=10, help="grasp angles (10)")
-    lazy.add_argument("--evaluator", default="default", help="evaluator directory")
-    lazy.add_argument("--seed", type=int, default=0)
-    lazy.set_defaults(handler=_cmd_bench_lazy)
-    service = kinds.add_parser(
-        "service", help="throughput with 1 and 2 workers, overhead, API latency at 100 rps"
-    )
-    service.add_argument("--objects", type=int, default=6, help="demo objects (default 6)")
-    service.add_argument("--seconds", type=float, default=10.0, help="API load duration")
-    service.set_defaults(handler=_cmd_bench_service)
-    soak = kinds.add_parser(
-        "soak", help="worker RSS over a long run of objects, and whether it grows"
-    )
-    soak.add_argument("--objects", type=int, default=500, help="objects annotated (500)")
-    soak.add_argument("--warmup", type=int, default=100, help="objects before the trend (100)")
-    soak.add_argument(
-        "--max-growth", type=float, default=10.0, help="MB per 100 objects allowed (10)"
-    )
-    soak.add_argument(
-        "--leak-bytes", type=int, default=0, help="leak this much per object on purpose"
-    )
-    soak.add_argument("--samples", action="store_true", help="print every RSS sample")
-    soak.set_defaults(handler=_cmd_bench_soak)
-    pipeline = kinds.add_parser(
-        "pipeline",
-        help="CPU-seconds per object and per stage at the paper's density, trials, memory, "
-        "lazy against exhaustive, and the cost of a 20,000-object corpus",
-    )
-    pipeline.add_argument("--objects", type=int, default=5, help="demo objects (default 5)")
-    pipeline.add_argument("--workers", type=int, default=2, help="processes at a time (2)")
-    pipeline.add_argument(
-        "--cores", default="2,16,64,256", help="core counts to project to (2,16,64,256)"
-    )
-    pipeline.add_argument(
-        "--exhaustive",
-        action="store_true",
-        help="also measure exhaustive mode (all 36 metrics for every grasp; about 850 "
-        "CPU-s per object) instead of estimating it",
-    )
-    pipeline.add_argument("--grid-step", type=float, default=None, help="m (paper: 0.005)")
-    pipeline.add_argument("--angles", type=int, default=None, help="grasp angles (paper: 20)")
-    pipeline.add_argument("--seed", type=int, default=0)
-    pipeline.add_argument("--out", default=None, help="also write the JSON report here")
-    pipeline.set_defaults(handler=_cmd_bench_pipeline)
-    quality = kinds.add_parser(
-        "quality",
-        help="train a grasp network on hybrid, epsilon-only and sim-success-only labels; "
-        "test each on unseen objects (needs the train and plots extras)",
-    )
-    quality.add_argument(
-        "--quick", action="store_true", help="4 objects, small images, 2 epochs (CI size)"
-    )
-    quality.add_argument("--objects", type=int, default=None, help="random_urdfs objects (40)")
-    quality.add_argument("--epochs", type=int, default=None, help="training epochs (30)")
-    quality.add_argument("--poses", type=int, default=None, help="attempts per test object (10)")
-    quality.add_argument(
-        "--seeds",
-        default=None,
-        help="comma-separated seeds, one split and training run each, pooled (0,1,2; --quick: 0)",
-    )
-    quality.add_argument("--workers", type=int, default=None, help="CPUs of the local Ray")
-    quality.add_argument("--cache-dir", default=None, help="preparation cache directory")
-    quality.add_argument(
-        "--out", default="quality-report", help="report directory (default quality-report)"
-    )
-    quality.add_argument("--json", action="store_true", help="print the JSON report")
-    quality.set_defaults(handler=_cmd_bench_quality)
-
-
-def _cmd_bench_pipeline(args) -> int:
-    from gmd.services.bench import bench_pipeline
-
-    try:
-        cores = tuple(int(c) for c in args.cores.split(","))
-    except ValueError:
-        raise ValueError(f"--cores takes comma-separated integers, got {args.cores!r}") from None
-    if args.objects < 1 or args.workers < 1 or min(cores) < 1:
-        raise ValueError("--objects, --workers and every --cores entry must be at least 1")
-    report = bench_pipeline(
-        args.objects, args.workers, cores, args.exhaustive, args.grid_step, args.angles, args.seed
-    )
-    text = json.dumps(report, indent=2)
-    if args.out:
-        Path(args.out).write_text(text)
-    print(text)
-    return 0
-
-
-def _cmd_bench_quality(args) -> int:
-    import importlib.util
-
-    missing = [m for m in ("torch", "matplotlib") if importlib.util.find_spec(m) is None]
-    if missing:
-        raise ValueError(
-            f"gmd bench quality needs {' and '.join(missing)}: pip install "
-            "'gmd-factory[train,plots]' (CPU PyTorch: add --extra-index-url "
-            "https://download.pytorch.org/whl/cpu)"
-        )
-
-    from gmd.services.quality import QualityParams, bench_quality, format_table
-
-    params = QualityParams.quick() if args.quick else QualityParams()
-    changes = {}
-    if args.seeds is not None:
-        try:
-            changes["seeds"] = tuple(int(seed) for seed in args.seeds.split(","))
-        except ValueError:
-            raise ValueError(
-                f"--seeds takes comma-separated integers, got {args.seeds!r}"
-            ) from None
-    if args.objects is not None:
-        changes["n_objects"] = args.objects
-    if args.poses is not None:
-        changes["poses"] = args.poses
-    if args.epochs is not None:
-        changes["net"] = dataclasses.replace(params.net, epochs=args.epochs)
-    if any(v is not None and v < 1 for v in (args.objects, args.poses, args.epochs)):
-        raise ValueError("--objects, --poses and --epochs must be at least 1")
-    params = dataclasses.replace(params, **changes)
-
-    def log(message: str) -> None:
-        print(f"[quality] {message}", file=sys.stderr, flush=True)
-
-    report = bench_quality(params, args.out, args.workers, args.cache_dir, log)
-    print(json.dumps(report, indent=2) if args.json else format_table(report))
-    print(
-        f"report: {Path(args.out) / 'quality.json'}, plot: {Path(args.out) / 'quality.png'}",
-        file=sys.stderr,
-    )
-    return 0
-
-
-def _cmd_bench_soak(args) -> int:
-    from gmd.services.bench import bench_soak
-
-    report = bench_soak(args.objects, args.warmup, args.max_growth, args.leak_bytes)
-    if not args.samples:
-        report.pop("samples")
-    print(json.dumps(report, indent=2))
-    return 0 if report["flat"] else 1
-
-
-def _cmd_bench_service(args) -> int:
-    from gmd.services.bench import bench_service
-
-    if args.objects < 2 or args.seconds <= 0:
-        raise ValueError("--objects must be at least 2 and --seconds positive")
-    print(json.dumps(bench_service(args.objects, seconds=args.seconds), indent=2))
-    return 0
-
-
-def _cmd_bench_lazy(args) -> int:
-    from gmd.services.bench import bench_lazy
-
-    if args.objects < 1:
-        raise ValueError("--objects must be at least 1")
-    report = bench_lazy(args.objects, args.grid_step, args.angles, args.evaluator, args.seed)
-    print(json.dumps(report, indent=2))
-    return 0
-
-
-def _cmd_bench_metrics(args) -> int:
-    from gmd.evaluator.costs import default_costs_path, write_group_costs
-    from gmd.services.bench import bench_metrics
-
-    if args.objects < 1:
-        raise ValueError("--objects must be at least 1")
-    report = bench_metrics(args.objects, args.seed)
-    out = write_group_costs(report, args.out or default_costs_path())
-    if args.json:
-        print(json.dumps(report, indent=2))
-    else:
-        print(f"ray casting: {report['ray_backend']}; {len(report['objects'])} objects")
-        print(f"{'group':15s} {'s/candidate':>12s} {'spread (min-max)':>24s}")
-        for group, cost in report["groups"].items():
-            low, high = cost["range"]
-            print(f"{group:15s} {cost['median']:12.3g} {low:11.3g} - {high:<11.3g}")
-        eps = report["epsilon"]
-        print(
-            f"epsilon: batched {eps['batched_s_per_grasp']:.3g} s/grasp, qhull loop "
-            f"{eps['hull_s_per_grasp']:.3g} s/grasp, {eps['speedup']:.1f}x"
-        )
-    print(f"group costs written to {out}", file=sys.stderr)
-    return 0
-
-
-def _cmd_bench_trials(args) -> int:
-    from gmd.services.bench import bench_trials
-
-    if args.objects < 1 or args.trials < 1:
-        raise ValueError("--objects and --trials must be at least 1")
-    print(json.dumps(bench_trials(args.objects, args.trials, args.seed), indent=2))
-    return 0
-
-
 def _params_from_args(args):
-    from gmd.workers.gripper import PRESETS
     from gmd.workers.pipeline import JobParams
-    from gmd.workers.preparation import PrepareParams
-    from gmd.workers.rendering import CameraParams
-    from gmd.workers.sampling import SamplingParams
 
-    if args.gripper not in PRESETS:
-        raise ValueError(
-            f"unknown gripper preset {args.gripper!r}; choose from {', '.join(PRESETS)}"
-        )
-    return JobParams(
-        gripper=PRESETS[args.gripper],
-        sampling=SamplingParams(grid_step=args.grid_step, n_angles=args.angles),
-        prepare=PrepareParams(target_size=args.target_size),
-        camera=dataclasses.replace(
-            CameraParams(), n_views=args.views, width=args.image_size, height=args.image_size
-        ),
+    return JobParams.from_options(
+        gripper=args.gripper,
+        grid_step=args.grid_step,
+        angles=args.angles,
+        views=args.views,
+        image_size=args.image_size,
+        target_size=args.target_size,
         seed=args.seed,
         shard_size=args.shard_size,
         groups=_groups_from_args(args),
@@ -470,13 +266,9 @@ def _cmd_run(args) -> int:
     from tqdm import tqdm
 
     from gmd.services.coordinator import run_job
-    from gmd.workers.corpus import demo_corpus, discover_corpus
+    from gmd.workers.corpus import open_corpus
 
-    if args.demo == bool(args.corpus):
-        raise ValueError("give a CORPUS path or --demo (one of them)")
-    entries = demo_corpus() if args.demo else discover_corpus(args.corpus)
-    if args.limit is not None:
-        entries = entries[: max(args.limit, 0)]
+    entries = open_corpus(corpus_spec(args), limit=args.limit)
     if not entries:
         raise ValueError("--limit leaves no objects to annotate")
     params = _params_from_args(args)
@@ -489,9 +281,10 @@ def _cmd_run(args) -> int:
         )
         bar.refresh()
 
+    cache_dir = str(args.cache_dir or load_settings().cache_dir)
     try:
         progress = run_job(
-            entries, args.out, params, args.workers, args.address, args.cache_dir, on_progress=show
+            entries, args.out, params, args.workers, args.address, cache_dir, on_progress=show
         )
     finally:
         bar.close()
@@ -631,13 +424,11 @@ def build_parser() -> argparse.ArgumentParser:
     _preview_parser(commands)
     _export_parser(commands)
     _verify_parser(commands)
-    _bench_parser(commands)
+    bench_commands.register(commands)
     _queue_parsers(commands)
     _serve_parser(commands)
     _pull_parser(commands)
-    from gmd.services.evaluator_cli import register
-
-    register(commands)
+    evaluator_cli.register(commands)
     return parser
 
 

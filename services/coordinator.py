@@ -15,11 +15,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from gmd.evaluator.decision import PROVISIONAL
 from gmd.evaluator.model import Evaluator
 from gmd.schema.writer import commit_shard, create_dataset, read_manifest, remove_stale_temps
+from gmd.services.raytasks import BoundedTasks, default_in_flight, init_ray
 from gmd.services.store import JobStore
-from gmd.workers.corpus import CorpusEntry
-from gmd.workers.pipeline import PROVISIONAL, JobParams, evaluator_path, process_shard
+from gmd.workers.corpus import CorpusEntry, open_corpus
+from gmd.workers.pipeline import JobParams, evaluator_path, process_shard
 
 # Workers are recycled after this many shard tasks: PyBullet and GL contexts leak memory.
 TASKS_PER_WORKER = 20
@@ -72,30 +74,13 @@ def describe_evaluator(name: str) -> dict[str, Any]:
     """Id, content hash and path of the evaluator a job labels with, verified by loading it."""
     if name == PROVISIONAL:
         return {"id": PROVISIONAL}
-    path = evaluator_path(name)
-    evaluator = Evaluator.load(path)
+    # Loaded afresh, not from the process's cache: the files may have changed since.
+    evaluator = Evaluator.load(evaluator_path(name))
     return {
-        "id": evaluator.evaluator_id,
-        "content_hash": evaluator.content_hash,
-        "path": str(path),
+        "id": evaluator.evaluator_id_,
+        "content_hash": evaluator.content_hash_,
+        "path": str(evaluator_path(name)),
     }
-
-
-def init_ray(workers: int | None, address: str | None) -> None:
-    import ray
-
-    if ray.is_initialized():
-        return
-    if address:
-        ray.init(address=address, log_to_driver=False)
-        return
-    ray.init(
-        num_cpus=workers or os.cpu_count(),
-        include_dashboard=False,
-        log_to_driver=False,
-        # The store holds only shard summaries and the job parameters.
-        object_store_memory=256 * 1024 * 1024,
-    )
 
 
 def run_job(
@@ -149,46 +134,41 @@ def run_job(
         num_cpus=1, max_calls=TASKS_PER_WORKER, max_retries=LOST_WORKER_RETRIES
     )(process_shard)
     params_ref = ray.put(params)
-    pending_plan = [(sid, members) for sid, members in plan if sid not in committed]
-    max_in_flight = 2 * max(1, int(ray.cluster_resources().get("CPU", 1)))
-    in_flight: dict[Any, tuple[str, list[CorpusEntry], int]] = {}
-    cache = cache_dir or os.environ.get("GMD_CACHE_DIR")
-    while pending_plan or in_flight:
-        if store is not None and store.job(job_id).cancel_requested:
-            for ref in in_flight:
-                ray.cancel(ref, force=True)
-            progress.cancelled = True
-            break
-        while pending_plan and len(in_flight) < max_in_flight:
-            shard_id, members = pending_plan.pop(0)
-            ref = shard_task.remote(shard_id, members, params_ref, str(out), cache)
-            in_flight[ref] = (shard_id, members, 0)
-            if store is not None:
-                store.start_shard(job_id, shard_id)
-        ready, _ = ray.wait(list(in_flight), num_returns=1)
-        for ref in ready:
-            shard_id, members, attempt = in_flight.pop(ref)
-            try:
-                summary = ray.get(ref)
-            except Exception as error:  # the task itself failed, not one of its objects
-                if attempt < ERROR_RETRIES:
-                    retry = shard_task.remote(shard_id, members, params_ref, str(out), cache)
-                    in_flight[retry] = (shard_id, members, attempt + 1)
-                    if store is not None:
-                        store.start_shard(job_id, shard_id)
-                else:
-                    progress.shards_failed.append({"shard_id": shard_id, "error": str(error)})
-                    if store is not None:
-                        store.fail_shard(job_id, shard_id, str(error))
-                continue
-            if commit_shard(out, shard_id, Path(summary["temp_dir"]), summary["counts"]):
-                progress.shards_committed += 1
-            if store is not None:
-                store.commit_shard(job_id, shard_id, summary["counts"], summary["objects"])
-            progress.add(summary["counts"])
-            progress.errors.extend(o for o in summary["objects"] if o["status"] == "failed")
-            if on_progress:
-                on_progress(progress)
+
+    def submit(attempt: tuple[str, list[CorpusEntry], int]):
+        shard_id, members, _ = attempt
+        if store is not None:
+            store.start_shard(job_id, shard_id)
+        return shard_task.remote(shard_id, members, params_ref, str(out), cache_dir)
+
+    tasks = BoundedTasks(submit, default_in_flight())
+    for shard_id, members in plan:
+        if shard_id not in committed:
+            tasks.put((shard_id, members, 0))
+
+    def cancelled() -> bool:
+        progress.cancelled = store is not None and store.job(job_id).cancel_requested
+        return progress.cancelled
+
+    for finished in tasks.finished(stop=cancelled):
+        shard_id, members, attempt = finished.item
+        if finished.error is not None:  # the task itself failed, not one of its objects
+            if attempt < ERROR_RETRIES:
+                tasks.put((shard_id, members, attempt + 1), first=True)
+            else:
+                progress.shards_failed.append({"shard_id": shard_id, "error": str(finished.error)})
+                if store is not None:
+                    store.fail_shard(job_id, shard_id, str(finished.error))
+            continue
+        summary = finished.value
+        if commit_shard(out, shard_id, Path(summary["temp_dir"]), summary["counts"]):
+            progress.shards_committed += 1
+        if store is not None:
+            store.commit_shard(job_id, shard_id, summary["counts"], summary["objects"])
+        progress.add(summary["counts"])
+        progress.errors.extend(o for o in summary["objects"] if o["status"] == "failed")
+        if on_progress:
+            on_progress(progress)
     # Nothing is in flight any more: a temporary shard left now belongs to a task whose
     # worker or node died after writing it (Ray ran the task again elsewhere).
     remove_stale_temps(out)
@@ -198,17 +178,11 @@ def run_job(
 def submit_job(
     store: JobStore, corpus: str, dataset: str, params: JobParams, limit: int | None = None
 ) -> str:
-    """Queue a job for a coordinator; ``corpus`` is a path or ``"demo"``. Returns its id."""
-    entries = _entries(corpus, limit)
+    """Queue a job for a coordinator; ``corpus`` is ``"demo"`` or an absolute path (see
+    ``locate_corpus``). Returns its id."""
+    entries = open_corpus(corpus, limit=limit)
     payload = {"job": params.to_dict(), "limit": limit}
     return store.create_job(corpus, str(Path(dataset).resolve()), payload, len(entries)).id
-
-
-def _entries(corpus: str, limit: int | None) -> list[CorpusEntry]:
-    from gmd.workers.corpus import demo_corpus, discover_corpus
-
-    entries = demo_corpus() if corpus == "demo" else discover_corpus(corpus)
-    return entries[:limit] if limit is not None else entries
 
 
 def serve_jobs(
@@ -242,7 +216,7 @@ def serve_jobs(
 def _run_stored(store: JobStore, job, workers, address, cache_dir) -> None:
     try:
         params = JobParams.from_dict(job.params["job"])
-        entries = _entries(job.corpus, job.params.get("limit"))
+        entries = open_corpus(job.corpus, limit=job.params.get("limit"))
         progress = run_job(
             entries, job.dataset, params, workers, address, cache_dir, store=store, job_id=job.id
         )

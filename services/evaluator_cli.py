@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -42,13 +41,15 @@ def register(commands) -> None:
     labels.add_argument("--out", required=True, help="expert-set Parquet to write")
     labels.add_argument(
         "--database",
-        default=os.environ.get("GMD_DATABASE_URL", "sqlite:///gmd-jobs.db"),
-        help="the API's job store URL ($GMD_DATABASE_URL, else sqlite:///gmd-jobs.db)",
+        default=None,
+        help="the API's job store URL (default: the settings', $GMD_DATABASE_URL, else "
+        "sqlite:///gmd-jobs.db)",
     )
     labels.add_argument(
         "--data-root",
-        default=os.environ.get("GMD_DATA_ROOT", "gmd-data"),
-        help="the API's data root, where pools/ lies ($GMD_DATA_ROOT, else gmd-data)",
+        default=None,
+        help="the API's data root, where pools/ lies (default: the settings', "
+        "$GMD_DATA_ROOT, else gmd-data)",
     )
     labels.set_defaults(handler=_cmd_labels)
 
@@ -84,36 +85,34 @@ def _training_options(parser) -> None:
 
 
 def _cmd_reference(args) -> int:
-    from gmd.services.expert import build_reference
-    from gmd.workers.corpus import demo_corpus, discover_corpus
-    from gmd.workers.pipeline import PROVISIONAL, JobParams
-    from gmd.workers.sampling import SamplingParams
+    from gmd.evaluator.decision import PROVISIONAL
+    from gmd.services.cli import corpus_spec
+    from gmd.services.reference_set import build_reference
+    from gmd.services.settings import load_settings
+    from gmd.workers.corpus import open_corpus
+    from gmd.workers.pipeline import JobParams
 
-    if args.demo == bool(args.corpus):
-        raise ValueError("give a CORPUS path or --demo (one of them)")
     if args.pool < 10:
         raise ValueError("--pool must be at least 10")
-    entries = demo_corpus() if args.demo else discover_corpus(args.corpus)
-    entries = entries[: args.limit] if args.limit else entries
-    params = JobParams(
-        sampling=SamplingParams(grid_step=args.grid_step, n_angles=args.angles),
-        seed=args.seed,
-        evaluator=PROVISIONAL,
+    entries = open_corpus(corpus_spec(args), limit=args.limit or None)
+    params = JobParams.from_options(
+        grid_step=args.grid_step, angles=args.angles, seed=args.seed, evaluator=PROVISIONAL
     )
+    cache_dir = args.cache_dir or str(load_settings().cache_dir)
 
     def show(result) -> None:
         state = result["status"] if result["status"] != "ok" else "ok"
         print(f"{result['object_id']}: {state} {result.get('error') or ''}", file=sys.stderr)
 
     summary = build_reference(
-        entries, args.out, params, args.pool, args.workers, args.address, args.cache_dir, show
+        entries, args.out, params, args.pool, args.workers, args.address, cache_dir, show
     )
     print(json.dumps(summary, indent=2))
     return 0
 
 
 def _cmd_import(args) -> int:
-    from gmd.evaluator.expert import read_expert_set, write_expert_set
+    from gmd.evaluator.expert_set import read_expert_set, write_expert_set
 
     table = read_expert_set(args.file)
     write_expert_set(table, args.out)
@@ -134,12 +133,14 @@ def _cmd_import(args) -> int:
 
 
 def _cmd_labels(args) -> int:
-    from gmd.evaluator.expert import write_expert_set
-    from gmd.services.labelling import export_expert_set, load_pool
+    from gmd.evaluator.expert_set import write_expert_set
+    from gmd.services.pools import export_expert_set, load_pool
+    from gmd.services.settings import load_settings
     from gmd.services.store import JobStore
 
-    pool = load_pool(args.pool, Path(args.data_root))
-    store = JobStore(args.database)
+    settings = load_settings()
+    pool = load_pool(args.pool, Path(args.data_root or settings.data_root))
+    store = JobStore(args.database or settings.database_url)
     store.migrate()
     table = export_expert_set(pool, store.labels(args.pool))
     if not table.num_rows:
@@ -169,7 +170,7 @@ def _training(args) -> dict:
 
 
 def _cmd_train(args) -> int:
-    from gmd.evaluator.expert import read_expert_set
+    from gmd.evaluator.expert_set import read_expert_set
     from gmd.evaluator.training import train_evaluator
 
     table = read_expert_set(args.expert_set)
@@ -180,12 +181,12 @@ def _cmd_train(args) -> int:
         )
     evaluator = train_evaluator(table, seed=args.seed, **_training(args))
     out = evaluator.save(args.out)
-    print(json.dumps({"evaluator": str(out.resolve()), **evaluator.report}, indent=2))
+    print(json.dumps({"evaluator": str(out.resolve()), **evaluator.report_}, indent=2))
     return 0
 
 
 def _cmd_report(args) -> int:
-    from gmd.evaluator.expert import default_reference_path, read_expert_set
+    from gmd.evaluator.expert_set import default_reference_path, read_expert_set
     from gmd.evaluator.training import compare_evaluators
 
     table = read_expert_set(args.expert_set or default_reference_path())
@@ -218,7 +219,7 @@ def _cmd_show(args) -> int:
                 "path": str(path.resolve()),
                 "verified": True,
                 **manifest,
-                "evaluator_id": evaluator.evaluator_id,
+                "evaluator_id": evaluator.evaluator_id_,
             },
             indent=2,
         )

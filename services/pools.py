@@ -10,21 +10,30 @@ bundled reference set is the pool ``reference-demo``; more pools are ``*.parquet
 from __future__ import annotations
 
 import hashlib
-import threading
+import io
+import json
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pybullet_data
 
-from gmd.evaluator.expert import (
+from gmd.evaluator.expert_set import (
     EXPERT_SCHEMA,
     default_reference_path,
     expert_metrics,
     expert_table,
     read_expert_set,
 )
+from gmd.workers.candidate_views import candidate_views
+from gmd.workers.corpus import CorpusEntry, demo_corpus
+from gmd.workers.pipeline import JobParams, load_and_prepare
+from gmd.workers.rendering import DepthRenderer
+from gmd.workers.sandbox import SandboxLimits, run_sandboxed
 
 REFERENCE_POOL = "reference-demo"
 POOLS_DIR = "pools"
@@ -59,13 +68,9 @@ class CandidatePool:
         pose = ";".join(f"{row[k]:.6f}" for k in ("x", "y", "z", "phi"))
         return f"{row['object_id']}|{pose}"
 
-    def params(self):
+    def params(self) -> JobParams:
         """The job parameters the pool's metrics were computed with (default ones if the
         file does not say)."""
-        import json
-
-        from gmd.workers.pipeline import JobParams
-
         metadata = self.table.schema.metadata or {}
         recorded = json.loads(metadata.get(b"gmd", b"{}")).get("params")
         return JobParams.from_dict(recorded) if recorded else JobParams()
@@ -80,21 +85,19 @@ def pool_paths(data_root: Path) -> dict[str, Path]:
     return paths
 
 
-_pools: dict[tuple[str, float], CandidatePool] = {}
-_pools_lock = threading.Lock()
-
-
 def load_pool(name: str, data_root: Path) -> CandidatePool:
     """The pool ``name``, read once per file version."""
     path = pool_paths(data_root).get(name)
     if path is None:
         raise PoolError(f"no labelling pool {name!r}")
-    key = (str(path), path.stat().st_mtime)
-    with _pools_lock:
-        if key not in _pools:
-            digest = hashlib.sha256(path.read_bytes()).hexdigest()
-            _pools[key] = CandidatePool(name, path, read_expert_set(path), digest)
-        return _pools[key]
+    return _read_pool(name, str(path), path.stat().st_mtime_ns)
+
+
+@lru_cache(maxsize=32)
+def _read_pool(name: str, path: str, mtime_ns: int) -> CandidatePool:
+    # Keyed by modification time too, so a rewritten pool file is read afresh.
+    data = Path(path).read_bytes()
+    return CandidatePool(name, Path(path), read_expert_set(path), hashlib.sha256(data).hexdigest())
 
 
 def labelling_order(
@@ -117,10 +120,9 @@ def labelling_order(
     """
     X = expert_metrics(pool.table)
     if evaluator is not None and np.isfinite(X).any():
-        p_xgb, p_svm = evaluator.fine.probabilities(X)
-        margin = np.minimum(
-            p_xgb - evaluator.fine.xgb_threshold, p_svm - evaluator.fine.svm_threshold
-        )
+        p_xgb, p_svm = evaluator.fine_.model_probabilities(X)
+        thresholds = evaluator.thresholds
+        margin = np.minimum(p_xgb - thresholds["xgb"], p_svm - thresholds["svm"])
         return np.argsort(np.abs(margin), kind="stable"), "uncertainty", margin
     rng = np.random.default_rng(seed)
     objects = np.asarray(pool.table.column("object_id").to_pylist(), dtype=object)
@@ -205,8 +207,6 @@ class CandidateViews:
     prepared objects and recent pictures in memory."""
 
     def __init__(self, data_root: Path, size: int = 360, cached_objects: int = 8):
-        from concurrent.futures import ThreadPoolExecutor
-
         self.data_root = Path(data_root).resolve()
         self.size = size
         self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="gmd-render")
@@ -226,10 +226,6 @@ class CandidateViews:
     def _entry(self, pool: CandidatePool, row: dict):
         """The corpus entry of a pool row: its source if that lies under the data root or the
         demo corpus, else the demo object of the same id (pools built elsewhere)."""
-        import pybullet_data
-
-        from gmd.workers.corpus import CorpusEntry, demo_corpus
-
         demo = {entry.object_id: entry for entry in demo_corpus()}
         roots = [self.data_root, Path(pybullet_data.getDataPath()).resolve()]
         source = Path(row["source"]).resolve() if row.get("source") else None
@@ -243,9 +239,6 @@ class CandidateViews:
         )
 
     def _prepared(self, pool: CandidatePool, row: dict, params):
-        from gmd.workers.pipeline import load_and_prepare
-        from gmd.workers.sandbox import SandboxLimits, run_sandboxed
-
         key = (pool.content_hash, row["object_id"])
         if key not in self._objects:
             entry = self._entry(pool, row)
@@ -267,11 +260,6 @@ class CandidateViews:
 
     def picture(self, pool: CandidatePool, candidate: int, view: str) -> bytes:
         """PNG bytes of one view of a candidate; call through ``executor``."""
-        import io
-
-        from gmd.workers.candidate_views import candidate_views
-        from gmd.workers.rendering import DepthRenderer
-
         if view not in VIEWS:
             raise PoolError(f"no view {view!r}; views are {', '.join(VIEWS)}")
         key = (pool.content_hash, candidate, view)

@@ -9,14 +9,15 @@ lists only such shards, so an interrupted pull never leaves a dataset that lies.
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
-import tempfile
 from pathlib import Path
 from typing import Any
 
-from gmd.schema.writer import sha256_file, shard_checksums
+import httpx
+
+from gmd.schema.files import atomic_write_json, sha256_file
+from gmd.schema.writer import shard_checksums
 
 
 class PullError(RuntimeError):
@@ -56,8 +57,6 @@ def _fetch(client, url: str, target: Path, size: int, sha256: str) -> int:
 
 def pull(api_url: str, job_id: str, out: str | os.PathLike, client=None) -> dict[str, Any]:
     """Download every committed shard of ``job_id`` into the dataset folder ``out``."""
-    import httpx
-
     own = client is None
     client = client or httpx.Client(base_url=api_url.rstrip("/"), timeout=120)
     out = Path(out)
@@ -88,9 +87,5 @@ def pull(api_url: str, job_id: str, out: str | os.PathLike, client=None) -> dict
     finally:
         if own:
             client.close()
-    local = {**manifest, "shards": complete}
-    handle, temp = tempfile.mkstemp(dir=out, prefix=".manifest-")
-    with os.fdopen(handle, "w") as stream:
-        json.dump(local, stream, indent=2)
-    os.replace(temp, out / "manifest.json")
+    atomic_write_json(out / "manifest.json", {**manifest, "shards": complete})
     return {"dataset": str(out.resolve()), "shards": len(complete), "bytes": transferred}

@@ -1,4 +1,5 @@
-"""``gmd expert-set``: build the automatic reference set on Ray, import expert labels."""
+"""The automatic reference set of a corpus, built on Ray: one task per object (``gmd
+expert-set reference``)."""
 
 from __future__ import annotations
 
@@ -9,13 +10,14 @@ from typing import Any
 
 import numpy as np
 
-from gmd.evaluator.expert import (
+from gmd.evaluator.expert_set import (
     NEGATIVE_RULE,
     POSITIVE_RULE,
     expert_table,
     write_expert_set,
 )
-from gmd.services.coordinator import LOST_WORKER_RETRIES, init_ray
+from gmd.services.coordinator import LOST_WORKER_RETRIES
+from gmd.services.raytasks import BoundedTasks, default_in_flight, init_ray
 from gmd.workers.corpus import CorpusEntry
 from gmd.workers.pipeline import JobParams
 from gmd.workers.reference import reference_object
@@ -41,25 +43,23 @@ def build_reference(
     init_ray(workers, address)
     task = ray.remote(num_cpus=1, max_retries=LOST_WORKER_RETRIES)(reference_object)
     params_ref = ray.put(params)
-    cache = cache_dir or os.environ.get("GMD_CACHE_DIR")
-    pending = list(entries)
-    in_flight: dict[Any, CorpusEntry] = {}
-    limit = 2 * max(1, int(ray.cluster_resources().get("CPU", 1)))
+    tasks = BoundedTasks(
+        lambda entry: task.remote(entry, params_ref, pool_size, cache_dir), default_in_flight()
+    )
+    for entry in entries:
+        tasks.put(entry)
     results = []
-    while pending or in_flight:
-        while pending and len(in_flight) < limit:
-            entry = pending.pop(0)
-            in_flight[task.remote(entry, params_ref, pool_size, cache)] = entry
-        ready, _ = ray.wait(list(in_flight), num_returns=1)
-        for ref in ready:
-            entry = in_flight.pop(ref)
-            try:
-                result = ray.get(ref)
-            except Exception as error:  # the worker died more often than Ray retries
-                result = {"object_id": entry.object_id, "status": "failed", "error": str(error)}
-            results.append(result)
-            if on_object:
-                on_object(result)
+    for finished in tasks.finished():
+        result = finished.value
+        if finished.error is not None:  # the worker died more often than Ray retries
+            result = {
+                "object_id": finished.item.object_id,
+                "status": "failed",
+                "error": str(finished.error),
+            }
+        results.append(result)
+        if on_object:
+            on_object(result)
     order = {e.object_id: i for i, e in enumerate(entries)}
     results.sort(key=lambda r: order[r["object_id"]])
     good = [r for r in results if r["status"] == "ok" and len(r["columns"]["object_id"])]

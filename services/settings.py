@@ -1,8 +1,10 @@
 """The service's settings: one typed model, from ``GMD_*`` environment variables (nested with
 ``__``, e.g. ``GMD_API__TOKEN``) or a YAML file named by ``GMD_CONFIG``.
 
-Ray's own ``RAY_ADDRESS`` is read as the default cluster address, so a service started next
-to a cluster finds it the way every Ray program does.
+Every command and the API read their database URL, data root and cache through this model;
+nothing else in ``gmd.services`` reads ``GMD_*`` variables. Ray's own ``RAY_ADDRESS`` is read
+as the default cluster address, so a service started next to a cluster finds it the way
+every Ray program does.
 """
 
 from __future__ import annotations
@@ -11,8 +13,11 @@ import os
 from functools import lru_cache
 from pathlib import Path
 
-from pydantic import BaseModel, Field, field_validator, model_validator
+import yaml
+from pydantic import BaseModel, Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from gmd.workers.preparation import default_cache_root
 
 
 class ApiSettings(BaseModel):
@@ -26,7 +31,7 @@ class ApiSettings(BaseModel):
     @field_validator("rate_limit", "write_rate_limit")
     @classmethod
     def _rate(cls, value: str) -> str:
-        from gmd.services.ratelimit import parse_rate
+        from gmd.services.api.ratelimit import parse_rate
 
         parse_rate(value)
         return value
@@ -36,7 +41,9 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="GMD_", env_nested_delimiter="__")
 
     database_url: str = "sqlite:///gmd-jobs.db"
-    data_root: Path = Path("gmd-data")  # datasets and uploads live below it
+    data_root: Path = Path("gmd-data")  # datasets, uploads and pools live below it
+    # The preparation cache of the jobs this process runs (GMD_CACHE_DIR).
+    cache_dir: Path = Field(default_factory=default_cache_root)
     ray_address: str | None = Field(default_factory=lambda: os.environ.get("RAY_ADDRESS"))
     api: ApiSettings = ApiSettings()
 
@@ -47,29 +54,30 @@ class Settings(BaseSettings):
         # The environment overrides the YAML file, which arrives as init arguments.
         return env_settings, init_settings, file_secret_settings
 
-    @model_validator(mode="after")
-    def _token_or_dev_mode(self) -> Settings:
+    def check_api_token(self) -> None:
+        """Refuse to serve mutating calls without a token: raises ValueError saying what to set."""
         if not self.api.dev_mode and not self.api.token:
             raise ValueError(
                 "set GMD_API__TOKEN (the bearer token for mutating calls), or GMD_API__DEV_MODE=1 "
                 "for a local server without one"
             )
-        return self
 
 
 def load_settings(path: str | Path | None = None) -> Settings:
-    """Settings from the environment, over the YAML file ``path`` (or ``$GMD_CONFIG``)."""
+    """Settings from the environment, over the YAML file ``path`` (or ``$GMD_CONFIG``).
+
+    Raises
+    ------
+    ValueError
+        with every invalid setting and why, in one line.
+    """
     path = path or os.environ.get("GMD_CONFIG")
     values = {}
     if path:
-        import yaml
-
         with open(path) as handle:
             values = yaml.safe_load(handle) or {}
         if not isinstance(values, dict):
             raise ValueError(f"{path} must hold a mapping of settings")
-    from pydantic import ValidationError
-
     try:
         return Settings(**values)
     except ValidationError as error:

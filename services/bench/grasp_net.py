@@ -10,7 +10,6 @@ them fits in minutes on two CPU cores. Needs PyTorch (``pip install 'gmd-factory
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -19,34 +18,9 @@ from torch import nn
 from torch.nn import functional
 
 from gmd.schema.grasps import PlanarGrasps
+from gmd.services.bench.quality import NetParams
 
 MAPS = ("quality", "cos", "sin", "width")
-
-
-@dataclass(frozen=True)
-class NetParams:
-    """Network size and training schedule.
-
-    Attributes
-    ----------
-    channels : width of the stem; the two stride-2 stages double it twice
-    residual_blocks : blocks at a quarter of the image resolution (GR-ConvNet has 5)
-    epochs, batch_size, learning_rate : Adam, GR-ConvNet's optimiser, at a fixed rate
-    width_scale : pixels that map to a width target of 1 (GR-ConvNet divides by 150 px on
-        300 px images; we divide by half the image side)
-    depth_clip : metres; depth is centred on the image's median and clipped to ± this,
-        then divided by it, so the input is in [-1, 1]
-    seed : the weights' initialisation and the batch order
-    """
-
-    channels: int = 16
-    residual_blocks: int = 3
-    epochs: int = 30
-    batch_size: int = 8
-    learning_rate: float = 1e-3
-    width_scale: float = 80.0
-    depth_clip: float = 0.1
-    seed: int = 0
 
 
 class _Residual(nn.Module):

@@ -21,8 +21,6 @@ pixels with a random axis.
 from __future__ import annotations
 
 import dataclasses
-import json
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -33,21 +31,19 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
+import pybullet_data
+from scipy.stats import binomtest
 
+from gmd.evaluator.expert_set import default_reference_path
+from gmd.evaluator.training import best_roc_threshold
 from gmd.schema.evaluation import jaccard_accuracy
 from gmd.schema.export import object_mask
+from gmd.schema.files import atomic_write_json
 from gmd.schema.grasps import PlanarGrasps
 from gmd.schema.loader import GraspImageDataset, grasp_targets, split_by_object
 from gmd.schema.metrics import resolve_groups
 from gmd.schema.reader import open_dataset
-from gmd.services.grasp_net import (
-    NetParams,
-    network_input,
-    predict_maps,
-    target_array,
-    top_grasp,
-    train_network,
-)
+from gmd.services.coordinator import run_job
 from gmd.workers.corpus import CorpusEntry, random_objects
 from gmd.workers.grasp_execution import GraspTester, InPlanePose
 from gmd.workers.metrics import robust_epsilon
@@ -58,7 +54,32 @@ from gmd.workers.sampling import SamplingParams
 POLICIES = ("hybrid", "epsilon", "sim_success")
 BASELINE = "centroid"
 PAPER_JACCARD = 0.742  # GR-ConvNet trained and tested on the paper's own data
-REFERENCE_SET = Path(__file__).resolve().parents[1] / "evaluator" / "reference"
+
+
+@dataclass(frozen=True)
+class NetParams:
+    """Network size and training schedule.
+
+    Attributes
+    ----------
+    channels : width of the stem; the two stride-2 stages double it twice
+    residual_blocks : blocks at a quarter of the image resolution (GR-ConvNet has 5)
+    epochs, batch_size, learning_rate : Adam, GR-ConvNet's optimiser, at a fixed rate
+    width_scale : pixels that map to a width target of 1 (GR-ConvNet divides by 150 px on
+        300 px images; we divide by half the image side)
+    depth_clip : metres; depth is centred on the image's median and clipped to ± this,
+        then divided by it, so the input is in [-1, 1]
+    seed : the weights' initialisation and the batch order
+    """
+
+    channels: int = 16
+    residual_blocks: int = 3
+    epochs: int = 30
+    batch_size: int = 8
+    learning_rate: float = 1e-3
+    width_scale: float = 80.0
+    depth_clip: float = 0.1
+    seed: int = 0
 
 
 @dataclass(frozen=True)
@@ -137,9 +158,7 @@ def epsilon_threshold() -> dict[str, Any]:
     The reference set holds each grasp's pose, so robust ε is computed for it here as for
     the job's grasps, with the default job parameters the set was built with.
     """
-    from gmd.evaluator.training import best_roc_threshold
-
-    table = pq.read_table(REFERENCE_SET / "reference-demo.parquet")
+    table = pq.read_table(default_reference_path())
     objects = np.asarray(table.column("object_id").to_pylist(), object)
     sources = table.column("source").to_pylist()
     poses = np.column_stack([table.column(k).to_numpy() for k in ("x", "y", "z", "phi")])
@@ -163,7 +182,6 @@ def epsilon_threshold() -> dict[str, Any]:
 def _reference_entry(object_id: str, source: str) -> CorpusEntry:
     # The set records where its meshes were on the machine that built it: find the same
     # file in this machine's pybullet_data.
-    import pybullet_data
 
     local = Path(pybullet_data.getDataPath()) / object_id
     return CorpusEntry(object_id, str(local if local.exists() else source))
@@ -217,24 +235,20 @@ def policy_labellers(
     return {"hybrid": hybrid, "epsilon": epsilon, "sim_success": sim_success}
 
 
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95 % Wilson score interval of a success rate."""
+def wilson_interval(successes: int, n: int) -> tuple[float, float]:
+    """95 % Wilson score interval of a success rate (scipy's ``binomtest``)."""
     if n == 0:
         return (0.0, 1.0)
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return (max(0.0, centre - half), min(1.0, centre + half))
+    interval = binomtest(successes, n).proportion_ci(confidence_level=0.95, method="wilson")
+    return (float(interval.low), float(interval.high))
 
 
 def sign_test(wins: int, losses: int) -> float:
     """Two-sided exact sign test of paired outcomes (ties dropped): the chance of a split at
     least this uneven if both were equally good."""
-    n = wins + losses
-    if n == 0:
+    if wins + losses == 0:
         return 1.0
-    tail = sum(math.comb(n, k) for k in range(0, min(wins, losses) + 1)) / 2**n
-    return min(1.0, 2 * tail)
+    return float(binomtest(wins, wins + losses, 0.5).pvalue)
 
 
 def bench_quality(
@@ -249,8 +263,6 @@ def bench_quality(
     The dataset goes to ``out_dir/dataset`` and is reused by a rerun with the same
     parameters (its committed shards are skipped), so only training and testing repeat.
     """
-    from gmd.services.coordinator import run_job
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
@@ -315,7 +327,7 @@ def bench_quality(
         "paper": {"jaccard_gr_convnet": PAPER_JACCARD},
         "seconds": seconds,
     }
-    (out_dir / "quality.json").write_text(json.dumps(report, indent=2))
+    atomic_write_json(out_dir / "quality.json", report)
     plot_quality(report, out_dir / "quality.png")
     return report
 
@@ -331,6 +343,14 @@ def _one_split(
     log: Callable[[str], None],
 ) -> dict[str, Any]:
     """One split of the objects (seeded), three networks trained, both tests run."""
+    from gmd.services.bench.grasp_net import (
+        network_input,
+        predict_maps,
+        target_array,
+        top_grasp,
+        train_network,
+    )
+
     split = split_by_object(
         objects, {"train": 1 - params.test_share, "test": params.test_share}, seed
     )
@@ -441,6 +461,8 @@ def simulated_attempts(
     attempts : one dict per (object, pose): ``object_id``, ``pose`` (yaw, offset) and
         0/1 success per model and for ``BASELINE``
     """
+    from gmd.services.bench.grasp_net import network_input, predict_maps, top_grasp
+
     attempts = []
     for k, object_id in enumerate(test_objects):
         tester = GraspTester(entries[object_id], job, Path(cache_dir) if cache_dir else None)

@@ -1,0 +1,1 @@
+"""The API's routers, one module per domain; ``create_app`` mounts them under ``/v1``."""

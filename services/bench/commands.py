@@ -1,0 +1,261 @@
+"""The ``gmd bench`` sub-commands: each parses its options and calls its benchmark, imported
+only when it runs (some need the optional PyTorch and matplotlib)."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def register(commands) -> None:
+    """Add ``gmd bench`` and its sub-commands to the CLI's sub-parsers."""
+    bench = commands.add_parser("bench", help="measure speeds; prints JSON")
+    kinds = bench.add_subparsers(dest="benchmark", required=True)
+    _trials_parser(kinds)
+    _metrics_parser(kinds)
+    _lazy_parser(kinds)
+    _service_parser(kinds)
+    _soak_parser(kinds)
+    _pipeline_parser(kinds)
+    _quality_parser(kinds)
+
+
+def _trials_parser(kinds) -> None:
+    trials = kinds.add_parser(
+        "trials", help="per-core speed of contacts and physics trials on demo objects"
+    )
+    trials.add_argument("--objects", type=int, default=3, help="demo objects (default 3)")
+    trials.add_argument("--trials", type=int, default=200, help="trials timed per object")
+    trials.add_argument("--seed", type=int, default=0)
+    trials.set_defaults(handler=_trials)
+
+
+def _trials(args) -> int:
+    from gmd.services.bench.trials import bench_trials
+
+    if args.objects < 1 or args.trials < 1:
+        raise ValueError("--objects and --trials must be at least 1")
+    print(json.dumps(bench_trials(args.objects, args.trials, args.seed), indent=2))
+    return 0
+
+
+def _metrics_parser(kinds) -> None:
+    metrics = kinds.add_parser(
+        "metrics", help="cost per candidate of each metric group on demo objects"
+    )
+    metrics.add_argument("--objects", type=int, default=3, help="demo objects (default 3)")
+    metrics.add_argument("--seed", type=int, default=0)
+    metrics.add_argument(
+        "--out",
+        default=None,
+        help="where to write the group costs (default: the evaluator's group_costs.json)",
+    )
+    metrics.add_argument("--json", action="store_true", help="print the full JSON report")
+    metrics.set_defaults(handler=_metrics)
+
+
+def _metrics(args) -> int:
+    from gmd.evaluator.costs import default_costs_path, write_group_costs
+    from gmd.services.bench.metrics import bench_metrics
+
+    if args.objects < 1:
+        raise ValueError("--objects must be at least 1")
+    report = bench_metrics(args.objects, args.seed)
+    out = write_group_costs(report, args.out or default_costs_path())
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print(f"ray casting: {report['ray_backend']}; {len(report['objects'])} objects")
+        print(f"{'group':15s} {'s/candidate':>12s} {'spread (min-max)':>24s}")
+        for group, cost in report["groups"].items():
+            low, high = cost["range"]
+            print(f"{group:15s} {cost['median']:12.3g} {low:11.3g} - {high:<11.3g}")
+        eps = report["epsilon"]
+        print(
+            f"epsilon: batched {eps['batched_s_per_grasp']:.3g} s/grasp, qhull loop "
+            f"{eps['hull_s_per_grasp']:.3g} s/grasp, {eps['speedup']:.1f}x"
+        )
+    print(f"group costs written to {out}", file=sys.stderr)
+    return 0
+
+
+def _lazy_parser(kinds) -> None:
+    lazy = kinds.add_parser(
+        "lazy", help="the lazy evaluator against exhaustive metrics on the same objects"
+    )
+    lazy.add_argument("--objects", type=int, default=3, help="demo objects (default 3)")
+    lazy.add_argument("--grid-step", type=float, default=0.01, help="m (0.01)")
+    lazy.add_argument("--angles", type=int, default=10, help="grasp angles (10)")
+    lazy.add_argument("--evaluator", default="default", help="evaluator directory")
+    lazy.add_argument("--seed", type=int, default=0)
+    lazy.set_defaults(handler=_lazy)
+
+
+def _lazy(args) -> int:
+    from gmd.services.bench.lazy import bench_lazy
+
+    if args.objects < 1:
+        raise ValueError("--objects must be at least 1")
+    report = bench_lazy(args.objects, args.grid_step, args.angles, args.evaluator, args.seed)
+    print(json.dumps(report, indent=2))
+    return 0
+
+
+def _service_parser(kinds) -> None:
+    service = kinds.add_parser(
+        "service", help="throughput with 1 and 2 workers, overhead, API latency at 100 rps"
+    )
+    service.add_argument("--objects", type=int, default=6, help="demo objects (default 6)")
+    service.add_argument("--seconds", type=float, default=10.0, help="API load duration")
+    service.set_defaults(handler=_service)
+
+
+def _service(args) -> int:
+    from gmd.services.bench.service import bench_service
+
+    if args.objects < 2 or args.seconds <= 0:
+        raise ValueError("--objects must be at least 2 and --seconds positive")
+    print(json.dumps(bench_service(args.objects, seconds=args.seconds), indent=2))
+    return 0
+
+
+def _soak_parser(kinds) -> None:
+    soak = kinds.add_parser(
+        "soak", help="worker RSS over a long run of objects, and whether it grows"
+    )
+    soak.add_argument("--objects", type=int, default=500, help="objects annotated (500)")
+    soak.add_argument("--warmup", type=int, default=100, help="objects before the trend (100)")
+    soak.add_argument(
+        "--max-growth", type=float, default=10.0, help="MB per 100 objects allowed (10)"
+    )
+    soak.add_argument(
+        "--leak-bytes", type=int, default=0, help="leak this much per object on purpose"
+    )
+    soak.add_argument("--samples", action="store_true", help="print every RSS sample")
+    soak.set_defaults(handler=_soak)
+
+
+def _soak(args) -> int:
+    from gmd.services.bench.soak import bench_soak
+
+    report = bench_soak(args.objects, args.warmup, args.max_growth, args.leak_bytes)
+    if not args.samples:
+        report.pop("samples")
+    print(json.dumps(report, indent=2))
+    return 0 if report["flat"] else 1
+
+
+def _pipeline_parser(kinds) -> None:
+    pipeline = kinds.add_parser(
+        "pipeline",
+        help="CPU-seconds per object and per stage at the paper's density, trials, memory, "
+        "lazy against exhaustive, and the cost of a 20,000-object corpus",
+    )
+    pipeline.add_argument("--objects", type=int, default=5, help="demo objects (default 5)")
+    pipeline.add_argument("--workers", type=int, default=2, help="processes at a time (2)")
+    pipeline.add_argument(
+        "--cores", default="2,16,64,256", help="core counts to project to (2,16,64,256)"
+    )
+    pipeline.add_argument(
+        "--exhaustive",
+        action="store_true",
+        help="also measure exhaustive mode (all 36 metrics for every grasp; about 850 "
+        "CPU-s per object) instead of estimating it",
+    )
+    pipeline.add_argument("--grid-step", type=float, default=None, help="m (paper: 0.005)")
+    pipeline.add_argument("--angles", type=int, default=None, help="grasp angles (paper: 20)")
+    pipeline.add_argument("--seed", type=int, default=0)
+    pipeline.add_argument("--out", default=None, help="also write the JSON report here")
+    pipeline.set_defaults(handler=_pipeline)
+
+
+def _pipeline(args) -> int:
+    from gmd.schema.files import atomic_write_json
+    from gmd.services.bench.pipeline import bench_pipeline
+
+    try:
+        cores = tuple(int(c) for c in args.cores.split(","))
+    except ValueError:
+        raise ValueError(f"--cores takes comma-separated integers, got {args.cores!r}") from None
+    if args.objects < 1 or args.workers < 1 or min(cores) < 1:
+        raise ValueError("--objects, --workers and every --cores entry must be at least 1")
+    report = bench_pipeline(
+        args.objects, args.workers, cores, args.exhaustive, args.grid_step, args.angles, args.seed
+    )
+    if args.out:
+        atomic_write_json(args.out, report)
+    print(json.dumps(report, indent=2))
+    return 0
+
+
+def _quality_parser(kinds) -> None:
+    quality = kinds.add_parser(
+        "quality",
+        help="train a grasp network on hybrid, epsilon-only and sim-success-only labels; "
+        "test each on unseen objects (needs the train and plots extras)",
+    )
+    quality.add_argument(
+        "--quick", action="store_true", help="4 objects, small images, 2 epochs (CI size)"
+    )
+    quality.add_argument("--objects", type=int, default=None, help="random_urdfs objects (40)")
+    quality.add_argument("--epochs", type=int, default=None, help="training epochs (30)")
+    quality.add_argument("--poses", type=int, default=None, help="attempts per test object (10)")
+    quality.add_argument(
+        "--seeds",
+        default=None,
+        help="comma-separated seeds, one split and training run each, pooled (0,1,2; --quick: 0)",
+    )
+    quality.add_argument("--workers", type=int, default=None, help="CPUs of the local Ray")
+    quality.add_argument("--cache-dir", default=None, help="preparation cache directory")
+    quality.add_argument(
+        "--out", default="quality-report", help="report directory (default quality-report)"
+    )
+    quality.add_argument("--json", action="store_true", help="print the JSON report")
+    quality.set_defaults(handler=_quality)
+
+
+def _quality(args) -> int:
+    missing = [m for m in ("torch", "matplotlib") if importlib.util.find_spec(m) is None]
+    if missing:
+        raise ValueError(
+            f"gmd bench quality needs {' and '.join(missing)}: pip install "
+            "'gmd-factory[train,plots]' (CPU PyTorch: add --extra-index-url "
+            "https://download.pytorch.org/whl/cpu)"
+        )
+    from gmd.services.bench.quality import QualityParams, bench_quality, format_table
+    from gmd.services.settings import load_settings
+
+    params = QualityParams.quick() if args.quick else QualityParams()
+    changes: dict[str, Any] = {}
+    if args.seeds is not None:
+        try:
+            changes["seeds"] = tuple(int(seed) for seed in args.seeds.split(","))
+        except ValueError:
+            raise ValueError(
+                f"--seeds takes comma-separated integers, got {args.seeds!r}"
+            ) from None
+    if args.objects is not None:
+        changes["n_objects"] = args.objects
+    if args.poses is not None:
+        changes["poses"] = args.poses
+    if args.epochs is not None:
+        changes["net"] = dataclasses.replace(params.net, epochs=args.epochs)
+    if any(v is not None and v < 1 for v in (args.objects, args.poses, args.epochs)):
+        raise ValueError("--objects, --poses and --epochs must be at least 1")
+    params = dataclasses.replace(params, **changes)
+
+    def log(message: str) -> None:
+        print(f"[quality] {message}", file=sys.stderr, flush=True)
+
+    cache_dir = args.cache_dir or str(load_settings().cache_dir)
+    report = bench_quality(params, args.out, args.workers, cache_dir, log)
+    print(json.dumps(report, indent=2) if args.json else format_table(report))
+    print(
+        f"report: {Path(args.out) / 'quality.json'}, plot: {Path(args.out) / 'quality.png'}",
+        file=sys.stderr,
+    )
+    return 0
