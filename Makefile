@@ -14,19 +14,22 @@ DEMO_OUT ?= demo-dataset
 # `gmd run --demo` (5 mm, 20 angles), about 8x the candidates.
 DEMO_FLAGS ?= --grid-step 0.01 --angles 10
 
-.PHONY: demo test lint format system-deps test-system-deps clean
+.PHONY: demo test test-fast lint format system-deps test-system-deps clean
 
 demo: system-deps $(STAMP)
 	$(BIN)/gmd run --demo $(DEMO_FLAGS) --out $(DEMO_OUT)
 
-test: system-deps test-system-deps $(STAMP)
-	$(BIN)/ruff check .
-	$(BIN)/ruff format --check .
-	$(BIN)/pytest
+test: system-deps test-system-deps lint
+	$(BIN)/pytest --durations=15
+
+# Everything but the slow families (chaos, soak, browser, fuzz, bench), on both cores.
+test-fast: system-deps lint
+	$(BIN)/pytest -m "not slow" -n 2 --dist loadgroup
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/lint-imports
 
 format: $(STAMP)
 	$(BIN)/ruff format .

@@ -1,4 +1,7 @@
-"""Shared fixtures: one local Ray for the session, a private preparation cache, test meshes."""
+"""Shared fixtures: one local Ray for the session, a private preparation cache, test meshes.
+
+Helpers that test files import (meshes, service settings, a quick job) are in ``helpers``.
+"""
 
 from __future__ import annotations
 
@@ -7,8 +10,24 @@ import os
 import numpy as np
 import pytest
 
+from .helpers import box_on_table
+
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+
+# The long families (pyproject.toml's markers); each of their tests is `slow` too, so that
+# `make test-fast` (-m "not slow") leaves them out and `make test` runs them.
+SLOW_FAMILIES = ("chaos", "soak", "browser", "fuzz", "bench")
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        if any(item.get_closest_marker(family) for family in SLOW_FAMILIES):
+            item.add_marker(pytest.mark.slow)
+        # Under pytest-xdist (`--dist loadgroup`) the tests that read the shared dataset run
+        # in one worker, so it is built once rather than once per worker.
+        if "small_dataset" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.xdist_group("small_dataset"))
 
 
 @pytest.fixture(scope="session")
@@ -33,15 +52,6 @@ def private_cache(tmp_path_factory, monkeypatch):
     return cache
 
 
-def box_on_table(extents=(0.04, 0.06, 0.05)):
-    """A box of the given size resting on the table, centred in xy."""
-    import trimesh
-
-    box = trimesh.creation.box(extents)
-    box.apply_translation([0, 0, extents[2] / 2])
-    return box
-
-
 @pytest.fixture
 def write_box(tmp_path):
     """Write a box mesh file and return its path."""
@@ -61,8 +71,9 @@ def rng():
 
 @pytest.fixture(scope="session")
 def small_dataset(ray_session, tmp_path_factory):
-    """A real dataset made by ``gmd run``: two demo objects, one shard each, two views of
-    160 px, labelled by the shipped evaluator. Shared read-only by the consumer tests."""
+    """A real dataset made by ``gmd run``: two demo objects on a 2 cm grid, one shard each,
+    two views of 160 px, labelled by the shipped evaluator. Shared read-only by the consumer
+    tests."""
     import contextlib
     import io
 
@@ -70,34 +81,7 @@ def small_dataset(ray_session, tmp_path_factory):
 
     out = tmp_path_factory.mktemp("small") / "dataset"
     args = ["run", "--demo", "--limit", "2", "--shard-size", "1", "--out", str(out)]
-    args += ["--grid-step", "0.01", "--angles", "8", "--views", "2", "--image-size", "160"]
+    args += ["--grid-step", "0.02", "--angles", "6", "--views", "2", "--image-size", "160"]
     with contextlib.redirect_stdout(io.StringIO()):
         assert main([*args, "--no-progress"]) == 0
     return out
-
-
-def service_settings(root, token, **api):
-    """Settings of an API and job store living under ``root``: a SQLite store, a data root,
-    the bearer ``token`` and any other API settings (rate limits, upload size)."""
-    from gmd.services.settings import ApiSettings, Settings
-    from gmd.services.store import sqlite_url
-
-    return Settings(
-        database_url=sqlite_url(root / "jobs.db"),
-        data_root=root / "data",
-        api=ApiSettings(token=token, **api),
-    )
-
-
-# A job request the API accepts and a coordinator finishes in seconds: two demo objects on a
-# coarse grid, one small view each, provisional labels.
-QUICK_JOB = {
-    "corpus": "demo",
-    "limit": 2,
-    "grid_step": 0.03,
-    "angles": 4,
-    "views": 1,
-    "image_size": 64,
-    "shard_size": 1,
-    "evaluator": "provisional",
-}

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .conftest import box_on_table
+from .helpers import box_on_table
 
 SECRET = "the-secret-that-must-not-leak"
 

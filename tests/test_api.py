@@ -11,7 +11,7 @@ from gmd.schema.metrics import METRIC_NAMES
 from gmd.services.api import create_app
 from gmd.services.settings import Settings, load_settings
 
-from .conftest import QUICK_JOB, service_settings
+from .helpers import QUICK_JOB, service_settings
 
 TOKEN = "test-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -162,8 +162,15 @@ def test_settings_need_a_token_outside_dev_mode_and_read_yaml_under_the_environm
     tmp_path, monkeypatch
 ):
     monkeypatch.delenv("GMD_API__TOKEN", raising=False)
+    monkeypatch.delenv("GMD_API__DEV_MODE", raising=False)
+    # Commands that serve nothing load settings without a token; serving refuses.
+    monkeypatch.setenv("GMD_CACHE_DIR", str(tmp_path / "cache"))
+    settings = Settings()
+    assert settings.cache_dir == tmp_path / "cache"
     with pytest.raises(ValueError, match="GMD_API__TOKEN"):
-        Settings()
+        settings.check_api_token()
+    with pytest.raises(ValueError, match="GMD_API__TOKEN"):
+        create_app(settings)
     config = tmp_path / "gmd.yaml"
     config.write_text(json.dumps({"database_url": "sqlite:///from-yaml.db", "api": {"token": "y"}}))
     monkeypatch.setenv("GMD_DATABASE_URL", "sqlite:///from-env.db")

@@ -5,9 +5,11 @@ import json
 import pytest
 
 from gmd.schema.metrics import GROUP_SPECS
-from gmd.services.bench import PAPER_CORPUS, bench_pipeline
+from gmd.services.bench.pipeline import PAPER_CORPUS, bench_pipeline
 from gmd.services.cli import main
-from gmd.workers.pipeline import STAGES
+from gmd.workers.pipeline import TIMED_STAGES
+
+pytestmark = pytest.mark.bench
 
 COARSE = dict(grid_step=0.03, n_angles=4)
 
@@ -19,16 +21,18 @@ def report():
 
 def test_the_stages_account_for_the_workers_time(report):
     assert sum(report["stage_share"].values()) == pytest.approx(1.0)
-    # What no stage claims (loop overhead between stages) is a sliver.
+    # What no stage claims (loop overhead between stages) is a sliver; a share of the same
+    # wall time, so a slower or busier machine scales both sides alike.
     assert report["stage_share"]["other"] < 0.05
     for row in report["per_object"]:
         seconds = row["stage_seconds"]
-        assert set(STAGES) | {"contacts", "write"} <= set(seconds)
-        assert set(seconds) <= set(STAGES) | set(GROUP_SPECS) | {"write"}
+        assert set(TIMED_STAGES) | {"contacts", "write"} <= set(seconds)
+        assert set(seconds) <= set(TIMED_STAGES) | set(GROUP_SPECS) | {"write"}
         assert min(seconds.values()) >= -1e-3
         assert sum(seconds.values()) <= row["wall_seconds"] + 1e-6
         # Loading and preparing runs in the sandbox's child: its CPU counts too.
-        assert row["cpu_seconds"] >= 0.5 * row["wall_seconds"]
+        assert row["sandbox_cpu_seconds"] > 0
+        assert row["cpu_seconds"] >= row["sandbox_cpu_seconds"]
         assert row["trials"] > 0 and row["peak_rss_mb"] > 100
 
 

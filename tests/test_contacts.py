@@ -5,7 +5,7 @@ from gmd.workers.contacts import centre_on_contacts, compute_contacts, ray_backe
 from gmd.workers.gripper import GripperSpec
 from gmd.workers.sampling import Candidates
 
-from .conftest import box_on_table
+from .helpers import box_on_table
 
 SIZE = (0.04, 0.06, 0.05)
 Z = 0.02

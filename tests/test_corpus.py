@@ -5,7 +5,7 @@ import pytest
 
 from gmd.workers.corpus import CorpusError, demo_corpus, discover_corpus
 
-from .conftest import box_on_table
+from .helpers import box_on_table
 
 
 def test_directory_corpus_lists_meshes_and_urdfs_but_not_urdf_parts(tmp_path):
@@ -46,3 +46,25 @@ def test_demo_corpus_files_ship_with_pybullet_data():
     assert len(entries) >= 10
     assert all(Path(e.path).is_file() for e in entries)
     assert len({e.object_id for e in entries}) == len(entries)
+
+
+def test_one_resolution_of_corpus_names_for_the_cli_the_api_and_the_coordinator(tmp_path):
+    from gmd.workers.corpus import locate_corpus, open_corpus
+
+    root = tmp_path / "data"
+    (root / "corpora" / "mine").mkdir(parents=True)
+    box_on_table().export(root / "corpora" / "mine" / "a.stl")
+    box_on_table().export(root / "corpora" / "mine" / "b.stl")
+    (tmp_path / "outside").mkdir()
+    assert locate_corpus("demo", root) == "demo"
+    located = locate_corpus("corpora/mine", root)
+    assert located == str((root / "corpora" / "mine").resolve())
+    assert [e.object_id for e in open_corpus("corpora/mine", root)] == ["a.stl", "b.stl"]
+    assert [e.object_id for e in open_corpus(located, limit=1)] == ["a.stl"]
+    assert open_corpus("demo", limit=2) == demo_corpus()[:2]
+    with pytest.raises(CorpusError, match="outside the server's data root"):
+        locate_corpus("../outside", root)
+    with pytest.raises(CorpusError, match="outside the server's data root"):
+        locate_corpus(str(tmp_path / "outside"), root)
+    with pytest.raises(CorpusError, match="no corpus 'nowhere' under the data root"):
+        locate_corpus("nowhere", root)

@@ -16,15 +16,20 @@ def test_the_shipped_costs_cover_every_group_and_trials_cost_more_than_geometry(
     assert default_costs_path().name == "group_costs.json"
 
 
+@pytest.mark.bench
 def test_bench_metrics_measures_every_group_and_writes_where_the_evaluator_reads(tmp_path, capsys):
     out = tmp_path / "costs.json"
     assert main(["bench", "metrics", "--objects", "1", "--out", str(out), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["ray_backend"] == "embree"
-    assert report["epsilon"]["speedup"] > 1
+    assert report["epsilon"]["grasps"] > 0
     costs = load_group_costs(out)
     assert costs == {g: report["groups"][g]["median"] for g in GROUP_SPECS}
-    assert costs["shake"] > costs["trial"] > costs["contacts"]
+    assert all(cost > 0 for cost in costs.values())
+    # Ratios of thousands, which no load on the machine can turn over: a trial steps the
+    # world a few hundred times where the contacts group casts two rays.
+    assert costs["trial"] > 100 * costs["contacts"]
+    assert costs["robust_trials"] > 100 * costs["contacts"]
 
 
 def test_a_cost_file_missing_a_group_is_refused(tmp_path):

@@ -11,7 +11,7 @@ from gmd.schema import open_dataset
 from gmd.schema.metrics import GROUP_SPECS, METRIC_GROUPS, METRIC_NAMES
 from gmd.services.cli import main
 
-from .conftest import box_on_table
+from .helpers import box_on_table
 
 # Metrics defined for every candidate, contact or not.
 ALWAYS_DEFINED = {
@@ -31,7 +31,8 @@ ALWAYS_DEFINED = {
     "robust_success_rate",
     "closure_agreement",
 }
-QUICK = ["--grid-step", "0.01", "--angles", "8", "--views", "2", "--image-size", "160"]
+# A coarse grid keeps each run to seconds; every object still has positives of both stages.
+QUICK = ["--grid-step", "0.02", "--angles", "6", "--views", "2", "--image-size", "160"]
 
 
 def _table_depth(record, rows, cols):
@@ -174,6 +175,7 @@ def test_missing_or_empty_corpus_exits_with_one_line(tmp_path, make_corpus):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.bench
 def test_bench_trials_reports_measured_rates(capsys):
     assert main(["bench", "trials", "--objects", "1", "--trials", "5"]) == 0
     report = json.loads(capsys.readouterr().out)
@@ -185,7 +187,8 @@ def test_bench_trials_reports_measured_rates(capsys):
 
 def test_exhaustive_run_keeps_every_candidate_with_all_36_metrics(ray_session, tmp_path, capsys):
     out = tmp_path / "exhaustive"
-    coarse = ["--grid-step", "0.03", "--angles", "4", "--views", "1", "--image-size", "96"]
+    # Every grasp gets six trials here: a few dozen grasps are enough to see them all kept.
+    coarse = ["--grid-step", "0.05", "--angles", "2", "--views", "1", "--image-size", "96"]
     code, summary, _ = _run(
         capsys, "--demo", "--limit", "1", "--exhaustive", "--out", str(out), *coarse
     )
@@ -231,8 +234,9 @@ def test_metrics_option_computes_only_the_groups_asked_for(ray_session, tmp_path
     assert code == 2 and "unknown metric group 'friction'" in err
 
 
+@pytest.mark.bench
 def test_lazy_labels_equal_exhaustive_labels_with_fewer_trials():
-    from gmd.services.bench import bench_lazy
+    from gmd.services.bench.lazy import bench_lazy
 
     report = bench_lazy(n_objects=1, grid_step=0.02, n_angles=6)
     row = report["objects"][0]

@@ -2,12 +2,16 @@
 
 import json
 import pickle
+from collections import Counter
 
 import numpy as np
 import pytest
+from sklearn.base import clone
+from sklearn.utils.estimator_checks import parametrize_with_checks
 
 from gmd.evaluator.costs import load_group_costs
-from gmd.evaluator.expert import (
+from gmd.evaluator.decision import MatrixSource
+from gmd.evaluator.expert_set import (
     ExpertSetError,
     expert_metrics,
     expert_table,
@@ -15,9 +19,10 @@ from gmd.evaluator.expert import (
     reference_labels,
     write_expert_set,
 )
+from gmd.evaluator.fine import FineModel
 from gmd.evaluator.model import Evaluator, EvaluatorError
 from gmd.evaluator.training import compare_evaluators, train_evaluator
-from gmd.schema.metrics import METRIC_NAMES
+from gmd.schema.metrics import GROUP_SPECS, METRIC_NAMES
 
 
 def synthetic_expert_set(n_objects=6, per_object=80, seed=0):
@@ -56,14 +61,89 @@ def trained():
 
 def test_training_reaches_the_recall_target_and_the_fine_stage_is_precise(trained):
     table, evaluator = trained
-    report = evaluator.report
+    report = evaluator.report_
     assert report["pruning_recall"] >= 0.99
     assert report["training_scores"]["coarse"]["recall"] >= 0.95
     assert report["training_scores"]["fine"]["precision"] >= 0.9
     decided = evaluator.decide(expert_metrics(table))
-    assert set(decided["stage"]) <= {"coarse", "fine"}
+    assert set(decided.stage) <= {"coarse", "fine"}
     # The fine probabilities exist exactly where the coarse stage passed the grasp.
-    assert np.array_equal(np.isfinite(decided["p_xgb"]), decided["stage"] == "fine")
+    assert np.array_equal(np.isfinite(decided.p_xgb), decided.stage == "fine")
+    assert np.array_equal(decided.rejected_by != "", decided.label == 0)
+
+
+class CountingSource:
+    """A metric source over known vectors that records which groups it was asked for."""
+
+    def __init__(self, X):
+        self.inner = MatrixSource(X)
+        self.asked = Counter()
+
+    def __len__(self):
+        return len(self.inner)
+
+    def group_values(self, group, indices):
+        self.asked[group] += len(indices)
+        return self.inner.group_values(group, indices)
+
+    def complete(self, indices):
+        for group in GROUP_SPECS:
+            self.asked[group] += len(indices)
+        return self.inner.complete(indices)
+
+
+def test_the_lazy_decision_equals_the_full_one_and_asks_only_what_it_needs(trained):
+    table, evaluator = trained
+    X = expert_metrics(table)
+    source = CountingSource(X)
+    lazy, full = evaluator.decide(source), evaluator.decide(X)
+    assert np.array_equal(lazy.label, full.label)
+    assert np.array_equal(lazy.stage, full.stage)
+    np.testing.assert_array_equal(lazy.p_xgb, full.p_xgb)
+    passed = int((full.stage == "fine").sum())
+    # Every group is asked for the fill-in of what passed; the tree's root group for all.
+    assert all(lazy.requested[g] >= passed for g in GROUP_SPECS)
+    assert max(lazy.requested.values()) == len(X)
+    assert sum(lazy.requested.values()) < len(X) * len(GROUP_SPECS)
+    assert sum(source.asked.values()) < len(X) * len(GROUP_SPECS)
+
+
+def test_the_evaluator_and_the_fine_model_follow_scikit_learn(trained):
+    table, evaluator = trained
+    X, y = expert_metrics(table), table.column("label").to_numpy()
+    assert clone(evaluator).get_params() == evaluator.get_params()
+    assert not hasattr(clone(evaluator), "tree_")
+    objects = table.column("object_id").to_pylist()
+    fresh = Evaluator(load_group_costs())
+    assert fresh.fit(X, y, groups=objects) is fresh
+    np.testing.assert_array_equal(evaluator.predict(X), evaluator.decide(X).label)
+    proba = evaluator.predict_proba(X)
+    assert proba.shape == (len(X), 2) and np.allclose(proba.sum(axis=1), 1)
+    np.testing.assert_array_equal(proba[:, 1] >= 0.5, evaluator.predict(X) == 1)
+    fine = FineModel(target_precision=0.9, seed=1)
+    assert fine.fit(X, y) is fine and fine.get_params() == {"target_precision": 0.9, "seed": 1}
+    p_xgb, p_svm = fine.model_probabilities(X)
+    np.testing.assert_array_equal(fine.predict(X), fine.accept(p_xgb, p_svm))
+
+
+def _fine_model_exceptions(estimator):
+    return {
+        "check_fit2d_1feature": "ten samples cannot be cross-validated for thresholds: the "
+        "model says it needs four grasps of each label, not a number of features"
+    }
+
+
+@parametrize_with_checks(
+    [FineModel(target_precision=0.8)], expected_failed_checks=_fine_model_exceptions
+)
+def test_the_fine_model_passes_scikit_learns_estimator_checks(estimator, check):
+    check(estimator)
+
+
+def test_the_fine_model_says_how_many_grasps_it_needs():
+    X = np.random.default_rng(0).normal(size=(12, len(METRIC_NAMES)))
+    with pytest.raises(ValueError, match="at least 4 grasps of each label"):
+        FineModel().fit(X, np.r_[np.zeros(9), np.ones(3)])
 
 
 def test_save_load_predict_round_trip_is_bit_identical(trained, tmp_path):
@@ -74,10 +154,10 @@ def test_save_load_predict_round_trip_is_bit_identical(trained, tmp_path):
     loaded = Evaluator.load(tmp_path / "ev")
     after = loaded.decide(X)
     for key in ("label", "stage"):
-        assert np.array_equal(before[key], after[key]), key
+        assert np.array_equal(getattr(before, key), getattr(after, key)), key
     for key in ("p_xgb", "p_svm"):
-        np.testing.assert_array_equal(before[key], after[key])
-    assert loaded.content_hash == evaluator.content_hash
+        np.testing.assert_array_equal(getattr(before, key), getattr(after, key))
+    assert loaded.content_hash_ == evaluator.content_hash_
     assert sorted(p.name for p in (tmp_path / "ev").iterdir()) == [
         "coarse_tree.npz",
         "fine_svm.skops",

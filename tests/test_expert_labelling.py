@@ -11,18 +11,18 @@ import pytest
 from fastapi.testclient import TestClient
 from PIL import Image
 
-from gmd.evaluator.expert import expert_metrics, read_expert_set
+from gmd.evaluator.expert_set import expert_metrics, read_expert_set
 from gmd.evaluator.model import Evaluator, default_evaluator_path
 from gmd.services.api import create_app
 from gmd.services.cli import main
-from gmd.services.labelling import (
+from gmd.services.pools import (
     REFERENCE_POOL,
     labelling_order,
     load_pool,
     next_candidate,
 )
 
-from .conftest import service_settings
+from .helpers import service_settings
 
 TOKEN = "label-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -53,8 +53,8 @@ def test_the_evaluator_orders_least_sure_first(pool):
     assert np.all(np.diff(np.abs(margin[order])) >= 0)
     # The margin is the fine stage's decision: accepted exactly where it is >= 0.
     X = expert_metrics(pool.table)
-    p_xgb, p_svm = evaluator.fine.probabilities(X)
-    assert np.array_equal(margin >= 0, evaluator.fine.accept(p_xgb, p_svm))
+    p_xgb, p_svm = evaluator.fine_.model_probabilities(X)
+    assert np.array_equal(margin >= 0, evaluator.fine_.accept(p_xgb, p_svm))
 
 
 def test_without_an_evaluator_the_order_is_stratified_over_objects(pool):
@@ -138,7 +138,7 @@ def test_exported_labels_are_an_expert_set_that_trains_an_evaluator(
     assert main(["train-evaluator", str(path), "--out", str(out)]) == 0
     trained = Evaluator.load(out)
     decided = trained.decide(expert_metrics(table))
-    assert decided["label"].shape == (361,)
+    assert decided.label.shape == (361,)
 
 
 def test_a_changed_pool_file_is_refused_at_export(client, settings, pool):

@@ -25,6 +25,8 @@ from gmd.workers.pipeline import JobParams
 from gmd.workers.rendering import CameraParams
 from gmd.workers.sampling import SamplingParams
 
+pytestmark = pytest.mark.chaos
+
 PARAMS = JobParams(
     sampling=SamplingParams(grid_step=0.02, n_angles=6),
     camera=CameraParams(n_views=1, width=64, height=64),

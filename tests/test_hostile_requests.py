@@ -11,7 +11,9 @@ from hypothesis import HealthCheck, given, settings
 from gmd.services.api import create_app
 from gmd.services.settings import ApiSettings, Settings
 
-from .conftest import service_settings
+from .helpers import service_settings
+
+pytestmark = pytest.mark.fuzz
 
 TOKEN = "fuzz-token"
 # Bounded: every operation gets this many generated requests per run.

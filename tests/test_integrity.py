@@ -16,7 +16,7 @@ from gmd.services.cli import main
 from gmd.services.coordinator import serve_jobs
 from gmd.services.store import JobStore
 
-from .conftest import QUICK_JOB, service_settings
+from .helpers import QUICK_JOB, service_settings
 
 TOKEN = "integrity-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}

@@ -1,6 +1,7 @@
 import numpy as np
 
-from gmd.evaluator.labelling import balance, provisional_labels
+from gmd.evaluator.provisional import provisional_labels
+from gmd.workers.balance import balance
 
 
 def test_provisional_label_needs_closure_and_success():
@@ -33,3 +34,27 @@ def test_balance_fills_from_the_other_stage_when_one_is_short():
     negatives = keep[labels[keep] == 0]
     assert len(negatives) == 8
     assert (rejected_by[negatives] == "fine").sum() == 1
+
+
+def test_the_provisional_rule_decides_as_its_labels_and_runs_trials_only_in_closure():
+    from gmd.evaluator.decision import MatrixSource
+    from gmd.evaluator.provisional import ProvisionalRule
+    from gmd.schema.metrics import METRIC_NAMES
+
+    X = np.full((5, len(METRIC_NAMES)), np.nan)
+    X[:, METRIC_NAMES.index("force_closure")] = [1, 1, 0, 1, 0]
+    X[:, METRIC_NAMES.index("sim_success")] = [1, 0, 1, 1, 1]
+    asked = {}
+
+    class Counting(MatrixSource):
+        def group_values(self, group, indices):
+            asked[group] = list(indices)
+            return super().group_values(group, indices)
+
+    decided = ProvisionalRule().decide(Counting(X))
+    assert decided.label.tolist() == [1, 0, 0, 1, 0]
+    assert decided.rejected_by.tolist() == ["", "fine", "coarse", "", "coarse"]
+    assert set(decided.stage) == {"provisional"} and np.isnan(decided.p_xgb).all()
+    # Trials only for the grasps in force closure; the sim_success of the others is unread.
+    assert asked["trial"] == [0, 1, 3]
+    assert decided.requested == {"contacts": 5, "trial": 3}

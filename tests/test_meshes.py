@@ -4,7 +4,7 @@ import trimesh
 
 from gmd.workers.meshes import LoadLimits, MeshRejected, load_mesh
 
-from .conftest import box_on_table
+from .helpers import box_on_table
 
 
 @pytest.mark.parametrize("suffix", [".obj", ".stl", ".ply", ".glb", ".off"])

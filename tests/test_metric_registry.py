@@ -19,7 +19,7 @@ from gmd.workers.gripper import GripperSpec
 from gmd.workers.metrics import MetricStore, ObjectContext
 from gmd.workers.sampling import Candidates
 
-from .conftest import box_on_table
+from .helpers import box_on_table
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "metrics.md"
 

@@ -13,7 +13,9 @@ import pytest
 from gmd.services.api import create_app
 from gmd.services.store import JobStore
 
-from .conftest import box_on_table, service_settings
+from .helpers import box_on_table, service_settings
+
+pytestmark = pytest.mark.browser
 
 TOKEN = "page-token"
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"

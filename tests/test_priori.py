@@ -19,7 +19,7 @@ from gmd.workers.priori import (
 from gmd.workers.sampling import Candidates
 from gmd.workers.wrench import epsilon_by_hull, primitive_wrenches, wrench_metrics
 
-from .conftest import box_on_table
+from .helpers import box_on_table
 
 GRIPPER = GripperSpec()
 RADIUS = 0.03

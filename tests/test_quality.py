@@ -11,9 +11,9 @@ torch = pytest.importorskip("torch")
 
 from gmd.schema.grasps import PlanarGrasps  # noqa: E402
 from gmd.schema.loader import grasp_targets  # noqa: E402
+from gmd.services.bench.grasp_net import target_array, top_grasp, turn_and_mirror  # noqa: E402
+from gmd.services.bench.quality import POLICIES, NetParams, sign_test, wilson_interval  # noqa: E402
 from gmd.services.cli import main  # noqa: E402
-from gmd.services.grasp_net import NetParams, target_array, top_grasp, turn_and_mirror  # noqa: E402
-from gmd.services.quality import POLICIES, sign_test, wilson_interval  # noqa: E402
 from gmd.workers.corpus import CorpusEntry  # noqa: E402
 from gmd.workers.metrics import MetricParams, robust_epsilon  # noqa: E402
 from gmd.workers.pipeline import JobParams, grasps_metrics  # noqa: E402
@@ -101,6 +101,7 @@ def test_robust_epsilon_is_the_mean_epsilon_of_the_perturbed_grasps(write_box, p
     assert robust[0] > robust[1] > 0 and robust[2] == 0
 
 
+@pytest.mark.bench
 def test_bench_quality_quick_runs_end_to_end_with_all_three_policies(
     ray_session, private_cache, tmp_path, capsys
 ):

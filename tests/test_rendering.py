@@ -11,7 +11,7 @@ from gmd.workers.rendering import (
     sample_cameras,
 )
 
-from .conftest import box_on_table
+from .helpers import box_on_table
 
 PARAMS = CameraParams(width=320, height=240)
 

@@ -194,7 +194,8 @@ def test_the_coordinator_runs_queued_jobs_and_records_every_shard(ray_session, s
     assert [s.state for s in shards] == ["committed", "committed"]
     dataset = open_dataset(job.dataset)
     assert job.grasps == dataset.grasps().num_rows
-    assert store.job(bad).state == "failed" and "shard size" in store.job(bad).error
+    failed = store.job(bad)
+    assert failed.state == "failed" and "invalid job parameters: seed:" in failed.error
     kinds = [e.kind for e in store.events(good)]
     assert kinds[0] == "queued" and kinds.count("shard") == 2 and kinds[-1] == "state"
 

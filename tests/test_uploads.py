@@ -10,7 +10,7 @@ from fastapi.testclient import TestClient
 
 from gmd.services.api import create_app
 
-from .conftest import box_on_table, service_settings
+from .helpers import box_on_table, service_settings
 
 AUTH = {"Authorization": "Bearer t"}
 
