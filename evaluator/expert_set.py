@@ -3,9 +3,10 @@
 An expert set is one Parquet file (``EXPERT_SCHEMA``): per row an object, a grasp pose in
 that object's prepared world frame, a label, who gave it (``annotator``), how (``origin``)
 and when (``labelled``, where known), and the 36 metrics (null where not yet computed).
-The automatic reference protocol below labels exhaustive-mode candidates conservatively;
-its rows carry ``origin = "reference-auto"`` and ``annotator = "gmd-reference-protocol"``
-and are never to be read as human labels.
+The automatic reference set is labelled by the independent MuJoCo judge
+(``gmd.workers.judge``): its rows carry ``origin = "reference-auto"``, ``annotator =
+"gmd-mujoco-judge"`` and the judge's ``judge_success_rate``, and are never to be read as
+human labels.
 """
 
 from __future__ import annotations
@@ -20,9 +21,10 @@ import pyarrow.parquet as pq
 
 from gmd.schema.metrics import METRIC_NAMES, METRIC_SPECS, in_force_closure
 
-EXPERT_SET_VERSION = "1.1"  # 1.1: labelled (when the label was given)
+# 1.1: labelled (when the label was given); 1.2: judge_success_rate
+EXPERT_SET_VERSION = "1.2"
 ORIGINS = ("reference-auto", "labelling-page", "import")
-REFERENCE_ANNOTATOR = "gmd-reference-protocol"
+REFERENCE_ANNOTATOR = "gmd-mujoco-judge"
 
 
 def _field(name, dtype, meaning, nullable=False, unit=""):
@@ -40,7 +42,13 @@ EXPERT_SCHEMA = pa.schema(
         _field("label", pa.int8(), "1 = good grasp, 0 = bad grasp"),
         _field("annotator", pa.string(), "who labelled it (a person, or the protocol)"),
         _field("origin", pa.string(), "how: " + "/".join(ORIGINS)),
-        _field("stratum", pa.string(), "reference protocol stratum, else null", True),
+        _field("stratum", pa.string(), "reference pool stratum, else null", True),
+        _field(
+            "judge_success_rate",
+            pa.float64(),
+            "share of the independent judge's noisy attempts that held; null = not judged",
+            True,
+        ),
         _field("labelled", pa.timestamp("us", tz="UTC"), "when the label was given", True),
     ]
     + [
@@ -58,46 +66,39 @@ class ExpertSetError(ValueError):
 
 # -- the automatic reference protocol ----------------------------------------------------------
 
-# Positive: it survives everything we can throw at it in simulation and analysis.
+# Written down before any evaluator was trained on the judge's labels (gmd.workers.judge
+# JudgeParams.success_threshold holds the number, and its reason).
 POSITIVE_RULE = (
+    "the independent MuJoCo judge's success rate over its noisy attempts (approach, close "
+    "under the force limit, lift, hold, five tugs, a shake) is at least the threshold"
+)
+NEGATIVE_RULE = "every judged grasp below the threshold"
+POOL_STRATA = ("force-closure", "contact", "no-contact")
+
+# The first release's rule over five of the 36 metrics, retired as a label because every
+# input is a feature of the models (they merely re-learnt it). It stays as a classifier the
+# report scores against the judge, named for what it is.
+RETIRED_RULE = (
     "in force closure (antipodal_angle <= atan mu), robust_success_rate >= 0.8, every shake "
-    "level survived (max_shake_level = 4), twist_success = 1 and center_distance <= 0.5 (a "
-    "central grasp)"
+    "level survived (max_shake_level = 4), twist_success = 1 and center_distance <= 0.5"
 )
 SHAKE_LEVELS = 4
-# Negative: everything else, from outright failures to grasps that hold only when nothing
-# goes wrong; a label for a robot should not bet on luck.
-NEGATIVE_RULE = "every grasp that is not positive"
 
 
-def reference_labels(
-    metrics: dict[str, np.ndarray], friction: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """The conservative reference label of fully computed candidates, with the gripper's
-    ``friction`` for force closure.
-
-    Returns
-    -------
-    labels : (n,) int8, 1 positive, 0 negative
-    strata : (n,) object, "positive", "hard-negative" (in force closure or successful in
-        the nominal trial, yet not robust, shake-proof and central) or "easy-negative"
-    """
+def retired_rule_labels(metrics: dict[str, np.ndarray], friction: float) -> np.ndarray:
+    """(n,) int8: the retired five-metric rule (RETIRED_RULE) on fully computed candidates,
+    with the gripper's ``friction`` for force closure. Not ground truth: its inputs are the
+    evaluator's own features."""
     m = {k: np.asarray(v, np.float64) for k, v in metrics.items()}
     with np.errstate(invalid="ignore"):
-        closure = in_force_closure(m["antipodal_angle"], friction)
         positive = (
-            closure
+            in_force_closure(m["antipodal_angle"], friction)
             & (m["robust_success_rate"] >= 0.8)
             & (m["max_shake_level"] == SHAKE_LEVELS)
             & (m["twist_success"] == 1)
             & (m["center_distance"] <= 0.5)
         )
-        plausible = closure | (m["sim_success"] == 1)
-    labels = positive.astype(np.int8)
-    strata = np.where(
-        positive, "positive", np.where(plausible, "hard-negative", "easy-negative")
-    ).astype(object)
-    return labels, strata
+    return positive.astype(np.int8)
 
 
 # -- files -------------------------------------------------------------------------------------

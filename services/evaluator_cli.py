@@ -14,13 +14,21 @@ def register(commands) -> None:
     kinds = expert.add_subparsers(dest="expert_command", required=True)
     reference = kinds.add_parser(
         "reference",
-        help="the automatic, conservative reference set (not human labels) of a corpus",
+        help="the automatic reference set of a corpus, labelled by the independent MuJoCo "
+        "judge (not human labels)",
     )
-    reference.add_argument("corpus", nargs="?", help="directory of meshes/URDFs, or a manifest")
+    reference.add_argument(
+        "corpus",
+        nargs="?",
+        help="directory of meshes/URDFs, a manifest, or 'reference' (the shipped set's objects)",
+    )
     reference.add_argument("--demo", action="store_true", help="the bundled demo corpus")
     reference.add_argument("--out", required=True, help="Parquet file to write")
     reference.add_argument(
-        "--pool", type=int, default=240, help="grasps per object given all 36 metrics (240)"
+        "--pool", type=int, default=80, help="grasps per object given all 36 metrics (80)"
+    )
+    reference.add_argument(
+        "--attempts", type=int, default=20, help="the judge's noisy attempts per grasp (20)"
     )
     reference.add_argument("--limit", type=int, default=None, help="only the first N objects")
     reference.add_argument("--workers", type=int, default=None, help="local Ray CPUs")
@@ -111,10 +119,13 @@ def _cmd_reference(args) -> int:
     from gmd.services.reference_set import build_reference
     from gmd.services.settings import load_settings
     from gmd.workers.corpus import open_corpus
+    from gmd.workers.judge import JudgeParams
     from gmd.workers.pipeline import JobParams
 
     if args.pool < 10:
         raise ValueError("--pool must be at least 10")
+    if args.attempts < 1:
+        raise ValueError("--attempts must be at least 1")
     entries = open_corpus(corpus_spec(args), limit=args.limit or None)
     params = JobParams.from_options(
         grid_step=args.grid_step, angles=args.angles, seed=args.seed, evaluator=PROVISIONAL
@@ -125,8 +136,9 @@ def _cmd_reference(args) -> int:
         state = result["status"] if result["status"] != "ok" else "ok"
         print(f"{result['object_id']}: {state} {result.get('error') or ''}", file=sys.stderr)
 
+    judge = JudgeParams(attempts=args.attempts)
     summary = build_reference(
-        entries, args.out, params, args.pool, args.workers, args.address, cache_dir, show
+        entries, args.out, params, args.pool, args.workers, args.address, cache_dir, show, judge
     )
     print(json.dumps(summary, indent=2))
     return 0

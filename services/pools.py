@@ -30,7 +30,7 @@ from gmd.evaluator.expert_set import (
     read_expert_set,
 )
 from gmd.workers.candidate_views import candidate_views
-from gmd.workers.corpus import CorpusEntry, demo_corpus
+from gmd.workers.corpus import CorpusEntry, reference_corpus
 from gmd.workers.pipeline import JobParams, load_and_prepare
 from gmd.workers.rendering import DepthRenderer
 from gmd.workers.sandbox import SandboxLimits, run_sandboxed
@@ -225,9 +225,9 @@ class CandidateViews:
 
     def _entry(self, pool: CandidatePool, row: dict):
         """The corpus entry of a pool row: its source if that lies under the data root
-        (sources a server recorded are relative to it) or in the demo corpus, else the demo
-        object of the same id (pools built elsewhere)."""
-        demo = {entry.object_id: entry for entry in demo_corpus()}
+        (sources a server recorded are relative to it) or in pybullet_data, else the reference
+        corpus's object of the same id (pools built elsewhere)."""
+        demo = {entry.object_id: entry for entry in reference_corpus()}
         roots = [self.data_root, Path(pybullet_data.getDataPath()).resolve()]
         source = row.get("source")
         path = (self.data_root / source).resolve() if source else None
@@ -237,7 +237,7 @@ class CandidateViews:
             return demo[row["object_id"]]
         raise PoolError(
             f"the mesh of {row['object_id']} (pool {pool.name}) is not under the server's data "
-            "root or the demo corpus"
+            "root or the reference corpus"
         )
 
     def _prepared(self, pool: CandidatePool, row: dict, params):

@@ -4,6 +4,7 @@ expert-set reference``)."""
 from __future__ import annotations
 
 import os
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -19,6 +20,7 @@ from gmd.evaluator.expert_set import (
 from gmd.services.coordinator import LOST_WORKER_RETRIES
 from gmd.services.raytasks import BoundedTasks, default_in_flight, init_ray
 from gmd.workers.corpus import CorpusEntry
+from gmd.workers.judge import JudgeParams
 from gmd.workers.pipeline import JobParams
 from gmd.workers.reference import reference_object
 
@@ -27,13 +29,14 @@ def build_reference(
     entries: list[CorpusEntry],
     out: str | os.PathLike,
     params: JobParams,
-    pool_size: int = 240,
+    pool_size: int = 80,
     workers: int | None = None,
     address: str | None = None,
     cache_dir: str | None = None,
     on_object: Callable[[dict[str, Any]], None] | None = None,
+    judge: JudgeParams = JudgeParams(),
 ) -> dict[str, Any]:
-    """Label a stratified pool of every object's grasps by the reference protocol.
+    """Label a stratified pool of every object's grasps by the independent judge.
 
     One Ray task per object, at most two per CPU in flight, collected with ``ray.wait``.
     A failed object is reported and left out; the set is written once, atomically.
@@ -44,7 +47,8 @@ def build_reference(
     task = ray.remote(num_cpus=1, max_retries=LOST_WORKER_RETRIES)(reference_object)
     params_ref = ray.put(params)
     tasks = BoundedTasks(
-        lambda entry: task.remote(entry, params_ref, pool_size, cache_dir), default_in_flight()
+        lambda entry: task.remote(entry, params_ref, pool_size, cache_dir, judge),
+        default_in_flight(),
     )
     for entry in entries:
         tasks.put(entry)
@@ -74,8 +78,15 @@ def build_reference(
             else np.concatenate(parts)
         )
     metadata = {
-        "kind": "automatic reference (not human labels)",
-        "protocol": {"positive": POSITIVE_RULE, "negative": NEGATIVE_RULE, "pool_size": pool_size},
+        "kind": "automatic reference labelled by the independent MuJoCo judge (not human labels)",
+        "protocol": {
+            "positive": POSITIVE_RULE,
+            "negative": NEGATIVE_RULE,
+            "success_threshold": judge.success_threshold,
+            "attempts": judge.attempts,
+            "pool_size": pool_size,
+        },
+        "judge": judge.to_dict(),
         "params": params.to_dict(),
     }
     table = expert_table(columns, metadata)
@@ -98,5 +109,9 @@ def build_reference(
                 strict=True,
             )
         ),
+        "judge_outcomes": dict(
+            sum((Counter(r.get("outcomes", {})) for r in good), Counter()).most_common()
+        ),
         "seconds_per_object": [round(r.get("seconds", 0.0), 1) for r in results],
+        "judge_seconds_per_object": [round(r.get("judge_seconds", 0.0), 1) for r in results],
     }

@@ -25,6 +25,11 @@ DEMO_OBJECTS = (
 
 
 DEMO = "demo"  # the corpus name of the bundled demo set
+# The shipped evaluator's training objects (`gmd expert-set reference --corpus reference`):
+# the demo set, whose household shapes (mug, duck, teddy, lego, jenga) are the hard ones,
+# and 27 more random_urdfs blobs. Objects from random_urdfs 100 up stay unseen by it.
+REFERENCE = "reference"
+REFERENCE_OBJECTS = (*DEMO_OBJECTS, *(f"random_urdfs/{i:03d}/{i:03d}.urdf" for i in range(10, 37)))
 
 
 class CorpusError(ValueError):
@@ -119,29 +124,37 @@ def _manifest_entries(manifest: Path, root: Path | None) -> list[CorpusEntry]:
 
 def demo_corpus() -> list[CorpusEntry]:
     """The documented demo subset of pybullet_data (see DEMO_OBJECTS)."""
+    return _pybullet_data_entries(DEMO_OBJECTS)
+
+
+def reference_corpus() -> list[CorpusEntry]:
+    """The shipped evaluator's training objects in pybullet_data (see REFERENCE_OBJECTS)."""
+    return _pybullet_data_entries(REFERENCE_OBJECTS)
+
+
+def _pybullet_data_entries(names) -> list[CorpusEntry]:
     import pybullet_data
 
     root = Path(pybullet_data.getDataPath())
-    return [CorpusEntry(name, str(root / name)) for name in DEMO_OBJECTS]
+    return [CorpusEntry(name, str(root / name)) for name in names]
 
 
 def random_objects(first: int, count: int) -> list[CorpusEntry]:
     """pybullet_data's random_urdfs ``first`` to ``first + count - 1`` (000 to 999).
 
-    The shipped evaluator's reference set uses the demo objects (random_urdfs 000 to 009
-    and five others), so objects from 100 up are unseen by it.
+    The shipped evaluator's reference set uses random_urdfs 000 to 036 and five others
+    (REFERENCE_OBJECTS), so objects from 100 up are unseen by it.
     """
-    import pybullet_data
-
     if not (0 <= first and first + count <= 1000 and count >= 0):
         raise ValueError(f"random_urdfs has objects 0 to 999; {first} + {count} leaves them")
-    root = Path(pybullet_data.getDataPath())
-    names = (f"random_urdfs/{i:03d}/{i:03d}.urdf" for i in range(first, first + count))
-    return [CorpusEntry(name, str(root / name)) for name in names]
+    return _pybullet_data_entries(
+        f"random_urdfs/{i:03d}/{i:03d}.urdf" for i in range(first, first + count)
+    )
 
 
 def locate_corpus(spec: str, root: str | Path | None = None) -> str:
-    """What a corpus name means: ``"demo"``, or the absolute path of a directory or manifest.
+    """What a corpus name means: ``"demo"`` or ``"reference"`` (sets of pybullet_data), or
+    the absolute path of a directory or manifest.
 
     With ``root`` (a server's data root) the path is taken relative to it and must stay
     inside it; without, relative to the working directory.
@@ -151,8 +164,8 @@ def locate_corpus(spec: str, root: str | Path | None = None) -> str:
     CorpusError
         when the path leaves ``root`` or does not exist below it.
     """
-    if spec == DEMO:
-        return DEMO
+    if spec in NAMED_CORPORA:
+        return spec
     if root is None:
         return str(Path(spec).resolve())
     root = Path(root).resolve()
@@ -164,6 +177,9 @@ def locate_corpus(spec: str, root: str | Path | None = None) -> str:
     return str(path)
 
 
+NAMED_CORPORA = {DEMO: demo_corpus, REFERENCE: reference_corpus}
+
+
 def open_corpus(
     spec: str, root: str | Path | None = None, limit: int | None = None
 ) -> list[CorpusEntry]:
@@ -172,7 +188,8 @@ def open_corpus(
     The one way the CLI, the API and the coordinator turn a corpus name into objects.
     """
     located = locate_corpus(spec, root)
-    entries = demo_corpus() if located == DEMO else discover_corpus(located, root)
+    named = NAMED_CORPORA.get(located)
+    entries = named() if named else discover_corpus(located, root)
     if root is not None:
         # A server records where an object came from by name, not by its path on the server.
         entries = [replace(e, source=f"{spec.rstrip('/')}/{e.object_id}") for e in entries]
