@@ -203,6 +203,49 @@ def write_expert_set(table: pa.Table, path: str | Path) -> Path:
     return path
 
 
+# Two rows are the same grasp when they agree to 0.1 mm and 1 mrad (the pool's own precision
+# is far finer; labels exported and re-imported through CSV keep six decimals).
+_GRASP_DECIMALS = {"x": 4, "y": 4, "z": 4, "phi": 3}
+
+
+def _grasp_keys(table: pa.Table) -> list[tuple]:
+    columns = [table.column("object_id").to_pylist()] + [
+        np.round(table.column(name).to_numpy(zero_copy_only=False), decimals).tolist()
+        for name, decimals in _GRASP_DECIMALS.items()
+    ]
+    return list(zip(*columns, strict=True))
+
+
+def merge_expert_sets(base: pa.Table, *overrides: pa.Table) -> pa.Table:
+    """``base`` with the rows of ``overrides`` (later ones win) taking precedence: a grasp
+    labelled in an override keeps that label and annotator, and gets the base row's
+    metrics and judge success rate where its own are null; grasps only in an override are
+    added. So human labels from the labelling page or an import replace the judge's on the
+    grasps they cover, and the judge's rate stays beside them for comparison.
+    """
+    merged = {key: row for key, row in zip(_grasp_keys(base), base.to_pylist(), strict=True)}
+    for table in overrides:
+        for key, row in zip(_grasp_keys(table), table.to_pylist(), strict=True):
+            under = merged.get(key)
+            if under is not None:
+                row = {k: (under[k] if v is None else v) for k, v in row.items()}
+                row["stratum"] = under["stratum"]
+            merged[key] = row
+    rows = list(merged.values())
+    columns = {
+        field.name: (
+            np.array([np.nan if r[field.name] is None else r[field.name] for r in rows])
+            if pa.types.is_floating(field.type)
+            else [r[field.name] for r in rows]
+        )
+        for field in EXPERT_SCHEMA
+    }
+    metadata = base.schema.metadata or {}
+    found = json.loads(metadata[b"gmd"]) if b"gmd" in metadata else {}
+    found["merged_overrides"] = [t.num_rows for t in overrides]
+    return expert_table(columns, found)
+
+
 def default_reference_path() -> Path:
     """The bundled automatic reference set (demo corpus, default gripper)."""
     return Path(__file__).with_name("reference") / "reference-demo.parquet"

@@ -1,8 +1,10 @@
 """The fine model: XGBoost and an SVM over all 36 metrics; a grasp is positive when both accept.
 
-Each model's threshold is chosen on out-of-fold training predictions as the lowest that
-still reaches the target precision, so the fine stage is precise by construction on the
-data it learnt from; the thresholds are stored with the evaluator.
+Each model's threshold is chosen on out-of-fold training predictions: the threshold of
+highest recall at which that model alone reaches the target precision (0.95 by default).
+Each vote is conservative by itself, and the fine stage, which needs both, more so; the
+thresholds and how often each model's vote rejects what the other accepts (``votes_``,
+out of fold) are stored with the evaluator.
 """
 
 from __future__ import annotations
@@ -67,6 +69,31 @@ def precision_threshold(y: np.ndarray, scores: np.ndarray, target: float) -> flo
     return float(s[np.flatnonzero(last_of_run)[np.argmax(precision[last_of_run])]])
 
 
+def vote_counts(
+    y: np.ndarray, p_xgb: np.ndarray, p_svm: np.ndarray, xgb_threshold: float, svm_threshold: float
+) -> dict:
+    """How the two votes combine on labelled grasps: counts of grasps each accepts, both
+    accept, one accepts while the other rejects, and each vote's precision and recall."""
+    y = np.asarray(y) == 1
+    xgb, svm = p_xgb >= xgb_threshold, p_svm >= svm_threshold
+
+    def scores(accepted: np.ndarray) -> dict:
+        hits = int(np.sum(accepted & y))
+        return {
+            "accepted": int(accepted.sum()),
+            "precision": hits / max(int(accepted.sum()), 1),
+            "recall": hits / max(int(y.sum()), 1),
+        }
+
+    return {
+        "xgb": scores(xgb),
+        "svm": scores(svm),
+        "both": scores(xgb & svm),
+        "xgb_accepts_svm_rejects": int(np.sum(xgb & ~svm)),
+        "svm_accepts_xgb_rejects": int(np.sum(svm & ~xgb)),
+    }
+
+
 def _towards_half(p: np.ndarray, threshold: float) -> np.ndarray:
     """``p`` mapped monotonically onto [0, 1] with ``threshold`` at 0.5."""
     low = p / (2 * threshold) if threshold > 0 else np.ones_like(p)
@@ -87,6 +114,8 @@ class FineModel(ClassifierMixin, BaseEstimator):
     xgb_ : fitted XGBClassifier
     svm_ : fitted scikit-learn pipeline (imputer, scaler, calibrated SVC)
     xgb_threshold_, svm_threshold_ : float, acceptance thresholds on their probabilities
+    votes_ : dict, out-of-fold counts of grasps each model accepts, both accept, and one
+        accepts while the other rejects, with precision and recall of each vote and of both
     classes_ : (2,) the labels, 0 and 1
     """
 
@@ -122,11 +151,13 @@ class FineModel(ClassifierMixin, BaseEstimator):
             shuffle=True,
             random_state=self.seed,
         )
-        thresholds = []
+        thresholds, out_of_fold = [], []
         for make in (_xgb, _svm):
             oof = cross_val_predict(make(self.seed), X, encoded, cv=folds, method="predict_proba")
             thresholds.append(precision_threshold(encoded, oof[:, 1], self.target_precision))
+            out_of_fold.append(oof[:, 1])
         self.xgb_threshold_, self.svm_threshold_ = thresholds
+        self.votes_ = vote_counts(encoded, *out_of_fold, *thresholds)
         self.xgb_ = _xgb(self.seed).fit(X, encoded)
         self.svm_ = _svm(self.seed).fit(X, encoded)
         return self

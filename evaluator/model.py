@@ -225,6 +225,9 @@ class Evaluator(ClassifierMixin, BaseEstimator):
             "groups_in_tree": used,
             "coarse_pass_rate": float(passed.mean()),
             "target_precision": self.target_precision,
+            "fine_thresholds": {"xgb": fine.xgb_threshold_, "svm": fine.svm_threshold_},
+            # Out of fold: how often each model's vote overrules the other's acceptance.
+            "fine_votes": fine.votes_,
             "fine_training_rows": int(len(y)),
             "training_scores": {
                 "coarse": classification_scores(y, passed),

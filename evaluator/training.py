@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import json
+from collections import Counter
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
 
-from gmd.evaluator.expert_set import expert_metrics
+from gmd.evaluator.expert_set import expert_metrics, retired_rule_labels
+from gmd.evaluator.fine import vote_counts
 from gmd.evaluator.model import Evaluator, classification_scores, hold_out_objects
 from gmd.schema.metrics import METRIC_NAMES
 
@@ -42,15 +45,100 @@ def best_roc_threshold(y: np.ndarray, scores: np.ndarray) -> float:
     return float(best)
 
 
+PAPER_LABELS = "human experts' labels of the paper's grasps (section 5.1)"
+
+
+def label_source(table: pa.Table) -> dict[str, Any]:
+    """Whose labels an expert set holds: rows by origin and annotator, and what they are."""
+    metadata = table.schema.metadata or {}
+    kind = json.loads(metadata[b"gmd"]).get("kind") if b"gmd" in metadata else None
+    return {
+        "kind": kind or "expert set",
+        "rows_by_origin": dict(Counter(table.column("origin").to_pylist()).most_common()),
+        "rows_by_annotator": dict(Counter(table.column("annotator").to_pylist()).most_common()),
+        "judged_rows": int(table.num_rows - table.column("judge_success_rate").null_count),
+    }
+
+
+def judge_threshold(table: pa.Table) -> float | None:
+    """The judge's label threshold an expert set records (reference sets do), else None."""
+    metadata = table.schema.metadata or {}
+    if b"gmd" not in metadata:
+        return None
+    return json.loads(metadata[b"gmd"]).get("protocol", {}).get("success_threshold")
+
+
+def _column(table: pa.Table, name: str) -> np.ndarray:
+    return table.column(name).to_numpy(zero_copy_only=False).astype(np.float64)
+
+
+def judge_agreement(table: pa.Table) -> dict[str, Any]:
+    """How independent the judge is of the PyBullet trials, on the rows it judged: its
+    label against ``sim_success`` (the nominal trial) and against ``robust_success_rate >=
+    0.8`` (the noisy trials), the rank correlation of its success rate with the robust rate,
+    and its agreement with any human labels present."""
+    from scipy.stats import spearmanr
+
+    threshold = judge_threshold(table)
+    rate = _column(table, "judge_success_rate")
+    judged = np.isfinite(rate)
+    if threshold is None or not judged.any():
+        return {"judged_rows": int(judged.sum())}
+    judge = rate >= threshold
+    robust = _column(table, "robust_success_rate")
+
+    def agreement(other: np.ndarray) -> dict[str, Any]:
+        rows = judged & np.isfinite(other)
+        positive = rows & (other >= 0.5)
+        return {
+            "rows": int(rows.sum()),
+            "agreement": float(np.mean(judge[rows] == positive[rows])) if rows.any() else None,
+            "judge_positive": int(np.sum(judge & rows)),
+            "other_positive": int(positive.sum()),
+            "both_positive": int(np.sum(judge & positive)),
+        }
+
+    rows = judged & np.isfinite(robust)
+    origins = np.asarray(table.column("origin").to_pylist(), dtype=object)
+    human = judged & (origins != "reference-auto")
+    labels = table.column("label").to_numpy()
+    return {
+        "judged_rows": int(judged.sum()),
+        "threshold": threshold,
+        "judge_positive_share": float(judge[judged].mean()),
+        "sim_success": agreement(_column(table, "sim_success")),
+        "robust_success_rate_0_8": agreement(np.where(np.isfinite(robust), robust >= 0.8, np.nan)),
+        "spearman_rate_vs_robust_rate": (
+            float(spearmanr(rate[rows], robust[rows]).statistic) if rows.sum() > 2 else None
+        ),
+        "human_rows": int(human.sum()),
+        "human_agreement": (
+            float(np.mean(judge[human] == (labels[human] == 1))) if human.any() else None
+        ),
+    }
+
+
 def compare_evaluators(
     table: pa.Table,
     group_costs: dict[str, float],
     test_fraction: float = 0.3,
     seed: int = 0,
+    friction: float | None = None,
     **train_params,
 ) -> dict[str, Any]:
     """Accuracy, precision and recall on held-out objects of the coarse model, the fine model
-    (both stages), an epsilon-only and a sim-success-only evaluator (Table 2 of the paper)."""
+    (both stages), an epsilon-only and a sim-success-only evaluator (Table 2 of the paper).
+
+    Every row is scored against the expert set's own labels (``label_source`` says whose:
+    for the shipped reference set, the independent MuJoCo judge's, not human labels as in
+    the paper). The retired five-metric rule (with the gripper's ``friction``: by default
+    the one the set records, else 0.8) is scored as a classifier beside them, named for what
+    it is; the fine model's two votes are counted on the held-out rows.
+    """
+    if friction is None:
+        metadata = table.schema.metadata or {}
+        params = json.loads(metadata[b"gmd"]).get("params", {}) if b"gmd" in metadata else {}
+        friction = params.get("gripper", {}).get("friction", 0.8)
     objects = np.asarray(table.column("object_id").to_pylist(), dtype=object)
     test = hold_out_objects(objects, test_fraction, seed + 1)
     train_table = table.filter(pa.array(~test))
@@ -68,8 +156,16 @@ def compare_evaluators(
         threshold = best_roc_threshold(y_train, X_train[:, column])
         scores = np.nan_to_num(X_test[:, column], nan=-np.inf)
         rows[name] = {**classification_scores(y_test, scores >= threshold), "threshold": threshold}
+    test_metrics = {name: X_test[:, i] for i, name in enumerate(METRIC_NAMES)}
+    rows["retired_metric_rule"] = classification_scores(
+        y_test, retired_rule_labels(test_metrics, friction)
+    )
+    p_xgb, p_svm = evaluator.fine_.model_probabilities(X_test)
+    thresholds = evaluator.thresholds
     return {
         "benchmark": "evaluator comparison",
+        "labels": label_source(table),
+        "paper_labels": PAPER_LABELS,
         "train_objects": sorted(set(objects[~test])),
         "test_objects": sorted(set(objects[test])),
         "paper_accuracy_percent": {
@@ -79,4 +175,9 @@ def compare_evaluators(
             "sim_success_only": 67.6,
         },
         "evaluators": rows,
+        "fine_thresholds": thresholds,
+        "fine_votes_held_out": vote_counts(
+            y_test, p_xgb, p_svm, thresholds["xgb"], thresholds["svm"]
+        ),
+        "judge_agreement": judge_agreement(table),
     }

@@ -44,6 +44,15 @@ def register(commands) -> None:
     imported.add_argument("--out", required=True, help="expert-set Parquet to write")
     imported.set_defaults(handler=_cmd_import)
 
+    merge = kinds.add_parser(
+        "merge",
+        help="a reference set with labelled sets taking precedence on the grasps they cover",
+    )
+    merge.add_argument("base", help="expert set, usually a reference set")
+    merge.add_argument("overrides", nargs="+", help="expert sets whose labels win (in order)")
+    merge.add_argument("--out", required=True, help="expert-set Parquet to write")
+    merge.set_defaults(handler=_cmd_merge)
+
     labels = kinds.add_parser(
         "labels", help="export the labelling page's labels of a pool as an expert set"
     )
@@ -144,24 +153,40 @@ def _cmd_reference(args) -> int:
     return 0
 
 
+def _print_written(table, out, **extra) -> None:
+    """Print what an expert-set command wrote: where, rows, positives, objects, origins."""
+    labels = table.column("label").to_numpy()
+    origins = table.column("origin").to_pylist()
+    summary = {
+        "expert_set": str(Path(out).resolve()),
+        "rows": table.num_rows,
+        "positives": int(labels.sum()),
+        "objects": len(set(table.column("object_id").to_pylist())),
+        "rows_by_origin": {o: origins.count(o) for o in sorted(set(origins))},
+        **extra,
+    }
+    print(json.dumps(summary, indent=2))
+
+
 def _cmd_import(args) -> int:
     from gmd.evaluator.expert_set import read_expert_set, write_expert_set
 
     table = read_expert_set(args.file)
     write_expert_set(table, args.out)
-    labels = table.column("label").to_numpy()
-    print(
-        json.dumps(
-            {
-                "expert_set": str(Path(args.out).resolve()),
-                "rows": table.num_rows,
-                "positives": int(labels.sum()),
-                "objects": len(set(table.column("object_id").to_pylist())),
-                "with_metrics": int(table.column("sim_success").null_count < table.num_rows),
-            },
-            indent=2,
-        )
-    )
+    with_metrics = int(table.column("sim_success").null_count < table.num_rows)
+    _print_written(table, args.out, with_metrics=with_metrics)
+    return 0
+
+
+def _cmd_merge(args) -> int:
+    from gmd.evaluator.expert_set import merge_expert_sets, read_expert_set, write_expert_set
+
+    base = read_expert_set(args.base)
+    overrides = [read_expert_set(path) for path in args.overrides]
+    table = merge_expert_sets(base, *overrides)
+    write_expert_set(table, args.out)
+    covered = base.num_rows + sum(t.num_rows for t in overrides) - table.num_rows
+    _print_written(table, args.out, relabelled=covered)
     return 0
 
 
@@ -228,12 +253,17 @@ def _cmd_report(args) -> int:
     )
     if not args.json:
         paper = report["paper_accuracy_percent"]
+        labels = report["labels"]
+        origins = ", ".join(f"{n} {o}" for o, n in labels["rows_by_origin"].items())
+        print(f"labels: {labels['kind']} ({origins})", file=sys.stderr)
+        print(f"the paper's figures are against {report['paper_labels']}", file=sys.stderr)
         print(f"held-out objects: {', '.join(report['test_objects'])}", file=sys.stderr)
-        print(f"{'evaluator':18s} {'accuracy':>9s} {'precision':>10s} {'recall':>8s} {'paper':>7s}")
+        print(f"{'evaluator':20s} {'accuracy':>9s} {'precision':>10s} {'recall':>8s} {'paper':>7s}")
         for name, row in report["evaluators"].items():
+            cited = f"{paper[name]:6.1f}%" if name in paper else "      -"
             print(
-                f"{name:18s} {100 * row['accuracy']:8.1f}% {100 * row['precision']:9.1f}% "
-                f"{100 * row['recall']:7.1f}% {paper[name]:6.1f}%"
+                f"{name:20s} {100 * row['accuracy']:8.1f}% {100 * row['precision']:9.1f}% "
+                f"{100 * row['recall']:7.1f}% {cited}"
             )
     print(json.dumps(report, indent=2) if args.json else "", end="\n" if args.json else "")
     return 0

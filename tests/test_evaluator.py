@@ -16,7 +16,7 @@ from gmd.evaluator.expert_set import (
     expert_metrics,
     expert_table,
     read_expert_set,
-    reference_labels,
+    retired_rule_labels,
     write_expert_set,
 )
 from gmd.evaluator.fine import FineModel
@@ -205,10 +205,16 @@ def test_a_tampered_manifest_is_refused(trained, tmp_path):
         Evaluator.load(tmp_path)
 
 
-def test_the_comparison_reports_all_four_evaluators():
+def test_the_comparison_reports_all_four_evaluators_and_the_retired_rule():
     report = compare_evaluators(synthetic_expert_set(seed=1), load_group_costs(), seed=0)
     rows = report["evaluators"]
-    assert set(rows) == {"coarse", "fine", "epsilon_only", "sim_success_only"}
+    assert set(rows) == {
+        "coarse",
+        "fine",
+        "epsilon_only",
+        "sim_success_only",
+        "retired_metric_rule",
+    }
     assert not set(report["test_objects"]) & set(report["train_objects"])
     # Good grasps need more than success here, so the fine model beats success alone.
     assert rows["fine"]["accuracy"] > rows["sim_success_only"]["accuracy"]
@@ -236,7 +242,7 @@ def test_expert_sets_import_from_csv_and_refuse_bad_labels(tmp_path):
         read_expert_set(missing)
 
 
-def test_the_reference_protocol_is_conservative():
+def test_the_retired_rule_is_the_five_metric_and():
     metrics = {name: np.full(5, np.nan) for name in METRIC_NAMES}
     metrics.update(
         antipodal_angle=np.array([0.1, 0.2, 0.3, 0.9, 0.1]),  # closure up to atan(0.8)
@@ -246,17 +252,11 @@ def test_the_reference_protocol_is_conservative():
         center_distance=np.array([0.1, 0.1, 0.1, np.nan, 0.1]),
         sim_success=np.array([1.0, 1.0, 0.0, 0.0, 1.0]),
     )
-    labels, strata = reference_labels(metrics, friction=0.8)
-    # Good only when it survives everything: one that lifts but is not robust, or drops the
-    # object under the shake, is a (hard) negative.
-    assert labels.tolist() == [1, 0, 0, 0, 0]
-    assert strata.tolist() == [
-        "positive",
-        "hard-negative",
-        "hard-negative",
-        "easy-negative",
-        "hard-negative",
-    ]
+    # Positive only when every term holds: not robust, or dropped under the shake, is not.
+    assert retired_rule_labels(metrics, friction=0.8).tolist() == [1, 0, 0, 0, 0]
+    metrics["antipodal_angle"][0] = 0.8  # beyond atan(0.8) = 0.675: out of force closure
+    assert retired_rule_labels(metrics, friction=0.8).tolist() == [0, 0, 0, 0, 0]
+    assert retired_rule_labels(metrics, friction=1.2).tolist() == [1, 0, 0, 0, 0]
 
 
 def test_train_and_report_commands_on_an_expert_set(tmp_path, capsys):
@@ -270,7 +270,107 @@ def test_train_and_report_commands_on_an_expert_set(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["verified"] is True
     assert main(["evaluator", "report", str(path), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
-    assert set(report["evaluators"]) == {"coarse", "fine", "epsilon_only", "sim_success_only"}
+    assert set(report["evaluators"]) == {
+        "coarse",
+        "fine",
+        "epsilon_only",
+        "sim_success_only",
+        "retired_metric_rule",
+    }
+    # It says whose labels it scores against, and that the paper's were human experts'.
+    assert report["labels"]["rows_by_origin"] == {"import": 480}
+    assert "human" in report["paper_labels"]
+    votes = report["fine_votes_held_out"]
+    assert votes["both"]["accepted"] <= min(votes["xgb"]["accepted"], votes["svm"]["accepted"])
+    assert votes["xgb"]["accepted"] - votes["both"]["accepted"] == votes["xgb_accepts_svm_rejects"]
+    assert main(["evaluator", "report", str(path)]) == 0
+    printed = capsys.readouterr()
+    assert "labels: expert set (480 import)" in printed.err
+    assert "retired_metric_rule" in printed.out
     # A second training into the same directory is refused, not merged.
     assert main(["train-evaluator", str(path), "--out", str(tmp_path / "ev")]) == 2
     assert "not empty" in capsys.readouterr().err
+
+
+def judged_set(rates, labels, origins, sim, robust, threshold=0.8):
+    n = len(rates)
+    columns = {name: np.full(n, np.nan) for name in METRIC_NAMES}
+    columns.update(sim_success=np.asarray(sim, float), robust_success_rate=np.asarray(robust))
+    return expert_table(
+        {
+            "object_id": [f"object-{i % 2}" for i in range(n)],
+            "x": np.arange(n) * 0.001,
+            "y": np.zeros(n),
+            "z": np.full(n, 0.02),
+            "phi": np.zeros(n),
+            "label": np.asarray(labels, np.int8),
+            "annotator": ["gmd-mujoco-judge" if o == "reference-auto" else "ada" for o in origins],
+            "origin": list(origins),
+            "judge_success_rate": np.asarray(rates, float),
+            **columns,
+        },
+        {"protocol": {"success_threshold": threshold}},
+    )
+
+
+def test_the_judges_agreement_with_pybullet_and_with_people_is_reported():
+    from gmd.evaluator.training import judge_agreement
+
+    table = judged_set(
+        rates=[1.0, 0.9, 0.5, 0.0, 0.85, 0.1],
+        labels=[1, 1, 0, 0, 0, 0],  # the people reject the fifth, which the judge accepts
+        origins=["reference-auto"] * 4 + ["labelling-page"] * 2,
+        sim=[1, 0, 1, 0, 1, 0],
+        robust=[1.0, 0.2, 0.8, 0.0, 0.8, 0.0],
+    )
+    found = judge_agreement(table)
+    assert found["judged_rows"] == 6 and found["threshold"] == 0.8
+    # judge positives: rows 0, 1, 4; sim positives: 0, 2, 4 -> agree on 0, 3, 4, 5
+    assert found["sim_success"]["agreement"] == pytest.approx(4 / 6)
+    assert found["sim_success"]["both_positive"] == 2
+    # robust >= 0.8: rows 0, 2, 4 -> the same agreement
+    assert found["robust_success_rate_0_8"]["agreement"] == pytest.approx(4 / 6)
+    assert found["human_rows"] == 2 and found["human_agreement"] == pytest.approx(0.5)
+
+
+def test_labelled_grasps_take_precedence_over_the_reference_and_keep_its_judge_rate(
+    tmp_path, capsys
+):
+    from gmd.evaluator.expert_set import merge_expert_sets, read_expert_set
+    from gmd.services.cli import main
+
+    base = judged_set(
+        rates=[1.0, 0.9, 0.0],
+        labels=[1, 1, 0],
+        origins=["reference-auto"] * 3,
+        sim=[1, 1, 0],
+        robust=[1.0, 1.0, 0.0],
+    )
+    human = expert_table(
+        {
+            "object_id": ["object-1", "object-0"],
+            "x": [0.001 + 1e-6, 0.5],  # the second grasp of the base (to 0.1 mm), and a new one
+            "y": [0.0, 0.0],
+            "z": [0.02, 0.02],
+            "phi": [0.0, 0.0],
+            "label": np.array([0, 1], np.int8),
+            "annotator": ["ada", "ada"],
+            "origin": ["import", "import"],
+        }
+    )
+    merged = merge_expert_sets(base, human)
+    assert merged.num_rows == 4
+    rows = {(r["object_id"], round(r["x"], 4)): r for r in merged.to_pylist()}
+    relabelled = rows[("object-1", 0.001)]
+    assert relabelled["label"] == 0 and relabelled["annotator"] == "ada"
+    assert relabelled["judge_success_rate"] == 0.9 and relabelled["sim_success"] == 1.0
+    assert rows[("object-0", 0.5)]["judge_success_rate"] is None
+    assert rows[("object-0", 0.0)]["label"] == 1  # untouched
+    # The command: the same, through files.
+    paths = [write_expert_set(t, tmp_path / f"{n}.parquet") for n, t in (("b", base), ("h", human))]
+    out = tmp_path / "merged.parquet"
+    assert main(["expert-set", "merge", str(paths[0]), str(paths[1]), "--out", str(out)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["relabelled"] == 1 and summary["rows"] == 4
+    assert summary["rows_by_origin"] == {"import": 2, "reference-auto": 2}
+    assert read_expert_set(out).column("label").to_pylist() == merged.column("label").to_pylist()

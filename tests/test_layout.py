@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from gmd.services.api import create_app
 from gmd.services.settings import ApiSettings, Settings
 
@@ -34,7 +36,17 @@ def test_every_layer_imports_only_the_layers_below_it():
     assert "0 broken" in run.stdout
 
 
-def test_an_upward_import_breaks_the_contract(tmp_path):
+@pytest.mark.parametrize(
+    "module, planted, reported",
+    [
+        # upwards, across the layers
+        ("schema/tables.py", "from gmd.services.settings import Settings", "gmd.services"),
+        # the judge reading the metrics, or running the PyBullet trials
+        ("workers/judge.py", "from gmd.workers.metrics import MetricStore", "gmd.workers.metrics"),
+        ("workers/judge.py", "import pybullet", "pybullet"),
+    ],
+)
+def test_a_forbidden_import_breaks_a_contract(tmp_path, module, planted, reported):
     # A copy of the four packages as a plain `gmd` package, which PYTHONPATH puts ahead of
     # the editable install, with one import the design forbids.
     for name in PACKAGES:
@@ -42,11 +54,13 @@ def test_an_upward_import_breaks_the_contract(tmp_path):
             ROOT / name, tmp_path / "gmd" / name, ignore=shutil.ignore_patterns("*.pyc")
         )
     shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
-    tables = tmp_path / "gmd" / "schema" / "tables.py"
-    tables.write_text(tables.read_text() + "\nfrom gmd.services.settings import Settings\n")
+    target = tmp_path / "gmd" / module
+    target.write_text(target.read_text() + f"\n{planted}\n")
     run = _lint_imports(tmp_path, pythonpath=tmp_path)
     assert run.returncode == 1, run.stdout[-3000:]
-    assert "gmd.schema.tables -> gmd.services.settings" in run.stdout
+    assert "1 broken" in run.stdout
+    importer = "gmd." + module.removesuffix(".py").replace("/", ".")
+    assert f"{importer} -> {reported}" in run.stdout
 
 
 def test_the_openapi_schema_is_the_published_one():
