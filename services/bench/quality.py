@@ -154,15 +154,16 @@ class QualityParams:
 def epsilon_threshold() -> dict[str, Any]:
     """Robust ε's best ROC point (Youden's J) against the shipped reference set's labels.
 
-    The reference set holds each grasp's pose, so robust ε is computed for it here as for
-    the job's grasps, with the default job parameters the set was built with.
+    The reference set holds every metric of its grasps, robust ε among them; it is computed
+    here (as for the job's grasps, with the default job parameters the set was built with)
+    only for rows where it is missing.
     """
     table = pq.read_table(default_reference_path())
     objects = np.asarray(table.column("object_id").to_pylist(), object)
     sources = table.column("source").to_pylist()
     poses = np.column_stack([table.column(k).to_numpy() for k in ("x", "y", "z", "phi")])
-    values = np.zeros(len(objects))
-    for object_id in dict.fromkeys(objects):
+    values = table.column("robust_epsilon").to_numpy(zero_copy_only=False).astype(np.float64)
+    for object_id in dict.fromkeys(objects[np.isnan(values)]):
         rows = np.flatnonzero(objects == object_id)
         entry = _reference_entry(object_id, sources[rows[0]])
         store = grasps_metrics(entry, JobParams(), poses[rows, :3], poses[rows, 3])

@@ -1,0 +1,64 @@
+"""Generated corpora (issue 18's adversarial objects): watertight, sized, seeded, varied."""
+
+import json
+
+import numpy as np
+
+from gmd.services.cli import main
+from gmd.workers.corpus import discover_corpus
+from gmd.workers.generated import MANIFEST, RECIPES, SIZE, adversarial_objects
+from gmd.workers.meshes import load_mesh
+
+
+def test_generated_objects_are_watertight_sized_and_one_piece():
+    objects = adversarial_objects(20, seed=1)
+    assert [o.recipe for o in objects[:5]] == list(RECIPES)
+    assert {(o.recipe, o.complexity) for o in objects} == {
+        (r, c) for r in RECIPES for c in (1, 2, 3, 4)
+    }
+    for obj in objects:
+        mesh = obj.mesh
+        assert mesh.is_watertight and mesh.is_volume, obj.name
+        assert mesh.body_count == 1, obj.name
+        assert mesh.extents.max() == np.float64(SIZE) or abs(mesh.extents.max() - SIZE) < 1e-9
+        assert mesh.extents.min() > 0.005, obj.name
+
+
+def test_the_recipes_make_what_they_say():
+    by_recipe = {o.recipe: o.mesh for o in adversarial_objects(5, seed=2)}
+    concavity = {r: m.volume / m.convex_hull.volume for r, m in by_recipe.items()}
+    assert concavity["cup"] < 0.4  # thin walls around a hollow
+    assert concavity["wide"] < 0.7  # a ring: the hole is inside its hull
+    assert concavity["handled"] < 0.95  # the handle's opening
+    # Lopsided: the centre of mass sits far along the long axis from the middle.
+    lopsided = by_recipe["lopsided"]
+    axis = np.argmax(lopsided.extents)
+    offset = abs(lopsided.center_mass[axis] - lopsided.bounds.mean(axis=0)[axis])
+    assert offset > 0.1 * lopsided.extents[axis]
+
+
+def test_the_same_seed_writes_the_same_corpus(tmp_path, capsys):
+    for name in ("a", "b"):
+        code = main(
+            ["corpus", "generate", "--count", "6", "--seed", "4", "--out", str(tmp_path / name)]
+        )
+        assert code == 0
+    summary = json.loads(capsys.readouterr().out.splitlines()[-1])
+    assert summary["objects"] == 6 and sum(summary["recipes"].values()) == 6
+    first, second = sorted((tmp_path / "a").glob("*.obj")), sorted((tmp_path / "b").glob("*.obj"))
+    assert [p.name for p in first] == [p.name for p in second] and len(first) == 6
+    assert all(a.read_bytes() == b.read_bytes() for a, b in zip(first, second, strict=True))
+    other = adversarial_objects(6, seed=5)
+    assert not np.array_equal(
+        other[0].mesh.vertices, adversarial_objects(6, seed=4)[0].mesh.vertices
+    )
+    # The directory is a corpus the pipeline reads; the record says how each was made.
+    entries = discover_corpus(tmp_path / "a")
+    assert len(entries) == 6
+    assert all(load_mesh(e.path).mesh.is_watertight for e in entries)
+    record = json.loads((tmp_path / "a" / MANIFEST).read_text())
+    assert record["seed"] == 4 and {o["recipe"] for o in record["objects"]} <= set(RECIPES)
+    assert (
+        main(["corpus", "generate", "--kind", "easy", "--count", "1", "--out", str(tmp_path / "c")])
+        == 2
+    )

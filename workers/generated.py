@@ -1,0 +1,149 @@
+"""Generated corpora: seeded, watertight meshes of controlled grasp difficulty.
+
+In the spirit of EGAD (Morrison et al. 2020): objects vary along two axes, shape
+complexity (how many primitives a shape is made of) and grasp difficulty (what makes it
+hard to hold: a handle, thin walls, a concave cup, mass far from the middle, a body wider
+than the opening). Shapes are unions and differences of primitives (manifold3d's exact
+booleans through trimesh), so every mesh is watertight by construction.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+KINDS = ("adversarial",)
+# Difficulty classes, easiest first; each object of an adversarial corpus takes one, in turn.
+RECIPES = ("blob", "handled", "cup", "lopsided", "wide")
+COMPLEXITY = (1, 2, 3, 4)  # primitives beyond the recipe's body
+SIZE = 0.10  # m, the longest side of a generated object before preparation scales it
+MANIFEST = "generated.json"  # not a corpus manifest: the directory itself is the corpus
+
+
+@dataclass(frozen=True)
+class GeneratedObject:
+    """One generated mesh and how it was made.
+
+    Attributes
+    ----------
+    name : file stem, unique within the corpus
+    recipe : one of RECIPES, the difficulty class
+    complexity : int, primitives added to the recipe's body
+    mesh : trimesh.Trimesh, watertight, longest side SIZE
+    """
+
+    name: str
+    recipe: str
+    complexity: int
+    mesh: object
+
+
+def _primitive(rng: np.random.Generator, scale: float):
+    import trimesh
+
+    kind = rng.choice(["box", "cylinder", "sphere", "cone"])
+    if kind == "box":
+        return trimesh.creation.box(rng.uniform(0.3, 1.0, 3) * scale)
+    if kind == "cylinder":
+        return trimesh.creation.cylinder(
+            radius=rng.uniform(0.15, 0.5) * scale, height=rng.uniform(0.3, 1.0) * scale
+        )
+    if kind == "sphere":
+        return trimesh.creation.icosphere(subdivisions=2, radius=rng.uniform(0.2, 0.5) * scale)
+    return trimesh.creation.cone(
+        radius=rng.uniform(0.2, 0.5) * scale, height=rng.uniform(0.3, 1.0) * scale
+    )
+
+
+def _placed(mesh, rng: np.random.Generator, offset: float):
+    import trimesh
+
+    mesh = mesh.copy()
+    mesh.apply_transform(trimesh.transformations.random_rotation_matrix(rng.random(3)))
+    direction = rng.normal(size=3)
+    mesh.apply_translation(direction / np.linalg.norm(direction) * offset)
+    return mesh
+
+
+def _union(meshes):
+    import trimesh
+
+    return trimesh.boolean.union(meshes, engine="manifold")
+
+
+def _body(recipe: str, rng: np.random.Generator):
+    """The recipe's body, about 0.1 m across, and the radius at which bumps may sit."""
+    import trimesh
+
+    if recipe == "blob":
+        return _primitive(rng, 0.08), 0.02
+    if recipe == "handled":
+        body = trimesh.creation.cylinder(radius=0.03, height=0.08)
+        handle = trimesh.creation.torus(major_radius=0.022, minor_radius=0.006)
+        handle.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+        handle.apply_translation([0.035, 0.0, 0.0])
+        return _union([body, handle]), 0.03
+    if recipe == "cup":
+        outer = trimesh.creation.cylinder(radius=0.035, height=0.08)
+        wall = rng.uniform(0.002, 0.004)
+        inner = trimesh.creation.cylinder(radius=0.035 - wall, height=0.08)
+        inner.apply_translation([0.0, 0.0, wall])
+        return trimesh.boolean.difference([outer, inner], engine="manifold"), 0.035
+    if recipe == "lopsided":
+        # A long bar with a heavy lump at one end: mass far from the middle of its length.
+        bar = trimesh.creation.box([0.14, 0.012, 0.012])
+        lump = trimesh.creation.icosphere(subdivisions=2, radius=0.025)
+        lump.apply_translation([0.06, 0.0, 0.0])
+        return _union([bar, lump]), 0.03
+    # wide: a flat ring, wider than the opening across, graspable only across its rim
+    ring = trimesh.creation.annulus(r_min=0.035, r_max=0.05, height=0.015)
+    return ring, 0.045
+
+
+def adversarial_objects(count: int, seed: int) -> list[GeneratedObject]:
+    """``count`` objects: recipes and complexities in turn (every recipe with every
+    complexity once per 20 objects), shapes drawn from ``np.random.default_rng(seed)``."""
+    import trimesh
+
+    if count < 1:
+        raise ValueError("count must be at least 1")
+    rng = np.random.default_rng(seed)
+    objects = []
+    for i in range(count):
+        recipe = RECIPES[i % len(RECIPES)]
+        complexity = COMPLEXITY[(i // len(RECIPES)) % len(COMPLEXITY)]
+        body, reach = _body(recipe, rng)
+        parts = [body] + [
+            _placed(_primitive(rng, 0.035), rng, rng.uniform(0.5, 1.0) * reach)
+            for _ in range(complexity)
+        ]
+        mesh = _union(parts) if len(parts) > 1 else body
+        # One connected, watertight piece, its longest side SIZE, centred.
+        pieces = mesh.split(only_watertight=True)
+        mesh = max(pieces, key=lambda p: p.volume) if len(pieces) else mesh
+        mesh = trimesh.Trimesh(mesh.vertices, mesh.faces)
+        mesh.apply_translation(-mesh.bounds.mean(axis=0))
+        mesh.apply_scale(SIZE / mesh.extents.max())
+        objects.append(GeneratedObject(f"{recipe}-{i:04d}", recipe, complexity, mesh))
+    return objects
+
+
+def write_generated(kind: str, count: int, seed: int, out: str | Path) -> Path:
+    """Write a generated corpus into ``out``: one OBJ per object, and ``generated.json``
+    (kind, seed, and per object its file, recipe and complexity). The directory is the
+    corpus (``gmd run DIR``); returns ``out``."""
+    if kind not in KINDS:
+        raise ValueError(f"unknown corpus kind {kind!r}; known: {', '.join(KINDS)}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    entries = []
+    for obj in adversarial_objects(count, seed):
+        obj.mesh.export(out / f"{obj.name}.obj")
+        record = {k: v for k, v in asdict(obj).items() if k != "mesh"}
+        entries.append({"path": f"{obj.name}.obj", **record})
+    manifest = {"kind": kind, "seed": seed, "count": count, "objects": entries}
+    (out / MANIFEST).write_text(json.dumps(manifest, indent=2))
+    return out
