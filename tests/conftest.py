@@ -71,16 +71,27 @@ def rng():
 
 @pytest.fixture(scope="session")
 def small_dataset(ray_session, tmp_path_factory):
-    """A real dataset made by ``gmd run``: two demo objects on a 2 cm grid, one shard each,
-    two views of 160 px, labelled by the shipped evaluator. Shared read-only by the consumer
-    tests."""
+    """A real dataset made by ``gmd run``: demo objects 000 and 009 on a 2 cm grid, one shard
+    each, two views of 160 px, labelled by the shipped evaluator. Shared read-only by the
+    consumer tests. (Not 000 and 001: the evaluator trained on the judge's labels finds no
+    good grasp of 001 at this grid, and the consumer tests want grasps in every image.)"""
     import contextlib
     import io
+    import shutil
+    from pathlib import Path
+
+    import pybullet_data
 
     from gmd.services.cli import main
 
-    out = tmp_path_factory.mktemp("small") / "dataset"
-    args = ["run", "--demo", "--limit", "2", "--shard-size", "1", "--out", str(out)]
+    base = tmp_path_factory.mktemp("small")
+    for name in ("000", "009"):
+        shutil.copytree(
+            Path(pybullet_data.getDataPath()) / "random_urdfs" / name,
+            base / "corpus" / "random_urdfs" / name,
+        )
+    out = base / "dataset"
+    args = ["run", str(base / "corpus"), "--shard-size", "1", "--out", str(out)]
     args += ["--grid-step", "0.02", "--angles", "6", "--views", "2", "--image-size", "160"]
     with contextlib.redirect_stdout(io.StringIO()):
         assert main([*args, "--no-progress"]) == 0

@@ -8,8 +8,10 @@ import threading
 import time
 import urllib.request
 
+import pyarrow.parquet as pq
 import pytest
 
+from gmd.evaluator.expert_set import default_reference_path
 from gmd.services.api import create_app
 from gmd.services.store import JobStore
 
@@ -183,7 +185,8 @@ def test_labelling_page_stores_labels_from_the_keyboard(server, page):
     assert [(lb["candidate"], lb["decision"], lb["annotator"]) for lb in labels] == [
         (shown, "accept", "ada")
     ]
-    assert "1 of 3600 labelled" in page.locator("#progress-text").text_content()
+    pool_size = pq.read_metadata(default_reference_path()).num_rows
+    assert f"1 of {pool_size} labelled" in page.locator("#progress-text").text_content()
 
     # Undo brings the same candidate back and removes the label.
     page.keyboard.press("u")
@@ -202,7 +205,8 @@ def test_labelling_page_stores_labels_from_the_keyboard(server, page):
     decisions = [(lb["candidate"], lb["decision"]) for lb in _call(server, labels_url)["data"]]
     assert decisions == [(shown, "reject"), (second, "skip")]
     progress = page.locator("#progress-text").text_content()
-    assert progress == "1 of 3600 labelled · 2 by you"
+    pool_size = pq.read_metadata(default_reference_path()).num_rows
+    assert progress == f"1 of {pool_size} labelled · 2 by you"
 
 
 def test_labelling_page_without_the_token_says_so_and_stores_nothing(server, page):
