@@ -178,10 +178,13 @@ def read_expert_set(path: str | Path) -> pa.Table:
     bad_origin = set(columns["origin"]) - set(ORIGINS)
     if bad_origin:
         raise ExpertSetError(f"{path}: unknown origin {sorted(bad_origin)}; use {ORIGINS}")
-    metadata = None
-    if table.schema.metadata and b"gmd" in table.schema.metadata:
-        metadata = json.loads(table.schema.metadata[b"gmd"])
-    return expert_table(columns, metadata)
+    return expert_table(columns, expert_metadata(table) or None)
+
+
+def expert_metadata(table: pa.Table) -> dict:
+    """What an expert set records of itself (kind, protocol, job parameters); {} if nothing."""
+    metadata = table.schema.metadata or {}
+    return json.loads(metadata[b"gmd"]) if b"gmd" in metadata else {}
 
 
 def expert_metrics(table: pa.Table) -> np.ndarray:
@@ -240,8 +243,7 @@ def merge_expert_sets(base: pa.Table, *overrides: pa.Table) -> pa.Table:
         )
         for field in EXPERT_SCHEMA
     }
-    metadata = base.schema.metadata or {}
-    found = json.loads(metadata[b"gmd"]) if b"gmd" in metadata else {}
+    found = expert_metadata(base)
     found["merged_overrides"] = [t.num_rows for t in overrides]
     return expert_table(columns, found)
 

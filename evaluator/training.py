@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import json
 from collections import Counter
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
 
-from gmd.evaluator.expert_set import expert_metrics, retired_rule_labels
+from gmd.evaluator.expert_set import expert_metadata, expert_metrics, retired_rule_labels
 from gmd.evaluator.fine import vote_counts
 from gmd.evaluator.model import Evaluator, classification_scores, hold_out_objects
 from gmd.schema.metrics import METRIC_NAMES
@@ -50,10 +49,8 @@ PAPER_LABELS = "human experts' labels of the paper's grasps (section 5.1)"
 
 def label_source(table: pa.Table) -> dict[str, Any]:
     """Whose labels an expert set holds: rows by origin and annotator, and what they are."""
-    metadata = table.schema.metadata or {}
-    kind = json.loads(metadata[b"gmd"]).get("kind") if b"gmd" in metadata else None
     return {
-        "kind": kind or "expert set",
+        "kind": expert_metadata(table).get("kind") or "expert set",
         "rows_by_origin": dict(Counter(table.column("origin").to_pylist()).most_common()),
         "rows_by_annotator": dict(Counter(table.column("annotator").to_pylist()).most_common()),
         "judged_rows": int(table.num_rows - table.column("judge_success_rate").null_count),
@@ -62,10 +59,7 @@ def label_source(table: pa.Table) -> dict[str, Any]:
 
 def judge_threshold(table: pa.Table) -> float | None:
     """The judge's label threshold an expert set records (reference sets do), else None."""
-    metadata = table.schema.metadata or {}
-    if b"gmd" not in metadata:
-        return None
-    return json.loads(metadata[b"gmd"]).get("protocol", {}).get("success_threshold")
+    return expert_metadata(table).get("protocol", {}).get("success_threshold")
 
 
 def _column(table: pa.Table, name: str) -> np.ndarray:
@@ -136,8 +130,7 @@ def compare_evaluators(
     it is; the fine model's two votes are counted on the held-out rows.
     """
     if friction is None:
-        metadata = table.schema.metadata or {}
-        params = json.loads(metadata[b"gmd"]).get("params", {}) if b"gmd" in metadata else {}
+        params = expert_metadata(table).get("params", {})
         friction = params.get("gripper", {}).get("friction", 0.8)
     objects = np.asarray(table.column("object_id").to_pylist(), dtype=object)
     test = hold_out_objects(objects, test_fraction, seed + 1)

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import hashlib
 import io
-import json
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -25,6 +24,7 @@ import pybullet_data
 from gmd.evaluator.expert_set import (
     EXPERT_SCHEMA,
     default_reference_path,
+    expert_metadata,
     expert_metrics,
     expert_table,
     read_expert_set,
@@ -71,8 +71,7 @@ class CandidatePool:
     def params(self) -> JobParams:
         """The job parameters the pool's metrics were computed with (default ones if the
         file does not say)."""
-        metadata = self.table.schema.metadata or {}
-        recorded = json.loads(metadata.get(b"gmd", b"{}")).get("params")
+        recorded = expert_metadata(self.table).get("params")
         return JobParams.from_dict(recorded) if recorded else JobParams()
 
 
