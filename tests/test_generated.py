@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from gmd.services.cli import main
 from gmd.workers.corpus import discover_corpus
@@ -62,3 +63,14 @@ def test_the_same_seed_writes_the_same_corpus(tmp_path, capsys):
         main(["corpus", "generate", "--kind", "easy", "--count", "1", "--out", str(tmp_path / "c")])
         == 2
     )
+
+
+def test_a_generated_spec_names_kind_count_and_seed():
+    from gmd.workers.generated import GeneratedSpec
+
+    assert GeneratedSpec.parse("demo") is None
+    assert GeneratedSpec.parse("adversarial") == GeneratedSpec("adversarial", 20, 0)
+    assert GeneratedSpec.parse("adversarial:7:3").name == "adversarial-n7-s3"
+    for bad in ("adversarial:7:3:1", "adversarial:seven", "adversarial:0"):
+        with pytest.raises(ValueError):
+            GeneratedSpec.parse(bad)

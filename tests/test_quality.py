@@ -12,9 +12,22 @@ torch = pytest.importorskip("torch")
 from gmd.schema.grasps import PlanarGrasps  # noqa: E402
 from gmd.schema.loader import grasp_targets  # noqa: E402
 from gmd.services.bench.grasp_net import target_array, top_grasp, turn_and_mirror  # noqa: E402
-from gmd.services.bench.quality import POLICIES, NetParams, sign_test, wilson_interval  # noqa: E402
+from gmd.services.bench.quality import (  # noqa: E402
+    DOMAINS,
+    NAMES,
+    POLICIES,
+    NetParams,
+    experiment_corpus,
+    floor_grasp,
+    label_cells,
+    sign_test,
+    stratified_share,
+    wilson_interval,
+)
 from gmd.services.cli import main  # noqa: E402
 from gmd.workers.corpus import CorpusEntry  # noqa: E402
+from gmd.workers.grasp_execution import GraspTester, InPlanePose  # noqa: E402
+from gmd.workers.judge import OUTCOMES  # noqa: E402
 from gmd.workers.metrics import MetricParams  # noqa: E402
 from gmd.workers.pipeline import JobParams, grasps_metrics  # noqa: E402
 from gmd.workers.preparation import PrepareParams  # noqa: E402
@@ -104,19 +117,20 @@ def test_robust_epsilon_is_the_mean_epsilon_of_the_perturbed_grasps(write_box, p
 
 
 @pytest.mark.bench
-def test_bench_quality_quick_runs_end_to_end_with_all_three_policies(
+def test_bench_quality_quick_runs_end_to_end_with_all_policies_floors_and_domains(
     ray_session, private_cache, tmp_path, capsys
 ):
     out = tmp_path / "report"
     code = main(["bench", "quality", "--quick", "--seeds", "0,1", "--out", str(out)])
     printed = capsys.readouterr().out
     assert code == 0
-    for name in (*POLICIES, "centroid", "seed 0", "seed 1"):
+    for name in (*NAMES, "seed 0 judge", "seed 1 pybullet", "judge accepts", "goal "):
         assert name in printed
     report = json.loads((out / "quality.json").read_text())
     assert (out / "quality.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (out / "quality.png").stat().st_size > 10_000
-    assert set(report["jaccard"]) == set(POLICIES)
+    assert report["job"]["failed"] == []
+    assert (report["job"]["train_objects"], report["job"]["test_objects"]) == (3, 2)
     for model in POLICIES:
         assert set(report["jaccard"][model]) == set(POLICIES)
         assert all(0.0 <= v <= 1.0 for v in report["jaccard"][model].values())
@@ -124,22 +138,160 @@ def test_bench_quality_quick_runs_end_to_end_with_all_three_policies(
     assert [r["seed"] for r in runs] == [0, 1]
     for run in runs:
         train, test = set(run["train_objects"]), set(run["test_objects"])
-        assert train and test and not train & test
-        # Every model and the baseline were tried on the same attempts.
+        # Disjoint seeds: the test corpus is another generated corpus.
+        assert all(o.startswith("adversarial-n3-s11/") for o in train)
+        assert all(o.startswith("adversarial-n2-s12/") for o in test)
+        # Every model and floor was tried on the same attempts, in both domains.
         assert len(run["attempts"]) == len(test) * report["params"]["poses"]
-        for name in (*POLICIES, "centroid"):
-            assert run["simulated"][name]["successes"] == sum(a[name] for a in run["attempts"])
+        for domain in DOMAINS:
+            for name in NAMES:
+                summary = run["simulated"][domain]["rates"][name]
+                assert summary["successes"] == sum(a[domain][name] for a in run["attempts"])
+        for attempt in run["attempts"]:
+            assert set(attempt["judge_outcome"].values()) <= set(OUTCOMES)
+            assert all(
+                attempt["judge"][n] == (attempt["judge_outcome"][n] == "held") for n in NAMES
+            )
         # The three policies label the same grasps differently (else the experiment is moot).
         assert len({run["training"][p]["positive_share"] for p in POLICIES}) == 3
         for p in POLICIES:
             training = run["training"][p]
             assert training["loss_last_epoch"] < training["loss_first_epoch"]
     # The pooled figures are the runs' together.
-    for name in (*POLICIES, "centroid"):
-        pooled = report["simulated"][name]
-        assert pooled["attempts"] == sum(r["simulated"][name]["attempts"] for r in runs)
-        assert pooled["successes"] == sum(r["simulated"][name]["successes"] for r in runs)
+    for domain in DOMAINS:
+        for name in NAMES:
+            pooled = report["simulated"][domain]["rates"][name]
+            per_run = [r["simulated"][domain]["rates"][name] for r in runs]
+            assert pooled["attempts"] == sum(r["attempts"] for r in per_run)
+            assert pooled["successes"] == sum(r["successes"] for r in per_run)
+        assert "hybrid vs sim_success" in report["simulated"][domain]["paired"]
     weighted = sum(r["jaccard"]["hybrid"]["epsilon"] * r["test_images"] for r in runs)
     expected = weighted / sum(r["test_images"] for r in runs)
     assert report["jaccard"]["hybrid"]["epsilon"] == pytest.approx(expected)
     assert report["epsilon_threshold"]["threshold"] > 0
+    # The label-level comparison judged up to label_sample grasps of every non-empty cell.
+    level = report["label_level"]
+    cells = level["cells"].values()
+    assert sum(c["judged"] for c in cells) == len(level["sampled"]) == len(level["accepted"])
+    assert all(c["judged"] == min(c["grasps"], 2) for c in cells)
+    assert level["attempts"] == 4 * len(level["sampled"])
+    assert sum(c["accepted"] for c in cells) == sum(level["accepted"])
+    for p in POLICIES:
+        shares = level["policies"][p]
+        assert shares["agreement"]["grasps"] == sum(c["grasps"] for c in cells)
+    assert set(report["difficulty"]) <= {"blob", "handled", "cup", "lopsided", "wide"}
+    assert sum(g["objects"] for g in report["difficulty"].values()) == 5
+    assert set(report["goals"]) == {
+        "hybrid_above_epsilon",
+        "hybrid_above_sim_success",
+        "trained_10_points_above_centroid",
+        "hybrid_jaccard_at_least_paper",
+    }
+
+
+def test_a_census_of_every_cell_gives_the_population_share_exactly():
+    cells = np.array([0, 0, 0, 1, 1, 3, 3, 3, 3, 7])
+    values = np.array([1, 0, 0, 1, 1, 0, 0, 0, 1, 1])
+    share = stratified_share(cells, np.arange(10), values, [0, 1, 3])
+    assert share["estimate"] == pytest.approx(4 / 9)
+    # Every grasp of the population was judged: no sampling error is left.
+    assert share["interval_95"] == pytest.approx([4 / 9, 4 / 9])
+    assert (share["grasps"], share["judged"]) == (9, 9)
+
+
+def test_a_stratified_sample_weights_each_cell_by_its_size():
+    # Cell 0 holds 90 grasps, cell 1 ten; two of each judged.
+    cells = np.array([0] * 90 + [1] * 10)
+    sampled = np.array([0, 1, 90, 91])
+    values = np.array([0, 0, 1, 1])
+    share = stratified_share(cells, sampled, values, [0, 1])
+    # The unweighted sample says 50 %; the population is 90 % cell 0, whose sample is 0.
+    assert share["estimate"] == pytest.approx(0.1)
+    # Two judged grasps that agree do not make a cell of 90 certain.
+    low, high = share["interval_95"]
+    assert low == 0.0 and 0.3 < high < 1.0
+    mixed = stratified_share(cells, sampled, np.array([0, 1, 1, 1]), [0, 1])
+    assert mixed["estimate"] == pytest.approx(0.9 * 0.5 + 0.1)
+    low, high = mixed["interval_95"]
+    assert low < mixed["estimate"] < high
+    assert stratified_share(cells, sampled, values, [5])["estimate"] is None
+
+
+def test_label_cells_give_each_policy_its_own_bit():
+    labels = {
+        "hybrid": np.array([1, 0, 0, 1], np.int8),
+        "epsilon": np.array([0, 1, 0, 1], np.int8),
+        "sim_success": np.array([0, 0, 1, 1], np.int8),
+    }
+    assert label_cells(labels).tolist() == [1, 2, 4, 7]
+
+
+def test_experiment_corpora_name_generated_objects_by_their_corpus(tmp_path):
+    objects = experiment_corpus("adversarial:3:5+household", tmp_path)
+    ids = list(objects)
+    assert ids[:3] == [
+        "adversarial-n3-s5/blob-0000.obj",
+        "adversarial-n3-s5/cup-0002.obj",
+        "adversarial-n3-s5/handled-0001.obj",
+    ]
+    assert [group for _, group in objects.values()] == [
+        "blob",
+        "cup",
+        "handled",
+        *["household"] * 5,
+    ]
+    assert {i for i in ids[3:]} >= {"objects/mug.urdf", "jenga/jenga.urdf"}
+    # A second corpus of another seed gives other names, and the same one is reused.
+    again = experiment_corpus("adversarial:3:6", tmp_path)
+    assert not set(again) & set(objects)
+    written = (tmp_path / "adversarial-n3-s5" / "blob-0000.obj").stat().st_mtime_ns
+    experiment_corpus("adversarial:3:5", tmp_path)
+    assert (tmp_path / "adversarial-n3-s5" / "blob-0000.obj").stat().st_mtime_ns == written
+    # A plain directory's objects are named by it, and a generated directory keeps recipes.
+    by_directory = experiment_corpus(str(tmp_path / "adversarial-n3-s6"), tmp_path)
+    assert list(by_directory.values())[2][1] == "handled"
+    assert list(by_directory)[0] == "adversarial-n3-s6/blob-0000.obj"
+    assert list(experiment_corpus("random_urdfs:100:2", tmp_path)) == [
+        "random_urdfs/100/100.urdf",
+        "random_urdfs/101/101.urdf",
+    ]
+    for bad, message in (
+        ("adversarial:2:1+adversarial:2:1", "twice"),
+        ("adversarial:x", "KIND"),
+        ("adversarial:0:1", "at least one"),
+        ("random_urdfs:7", "FIRST:COUNT"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            experiment_corpus(bad, tmp_path)
+
+
+def test_a_world_grasp_at_a_pose_is_the_same_grasp_of_the_prepared_object():
+    pose = InPlanePose(yaw=2.5, offset=(0.02, -0.01))
+    point = np.array([0.013, -0.021, 0.04])
+    world = (pose.matrix @ np.append(point, 1.0))[:3]
+    x, y, z, phi = pose.to_object_frame(world, phi=0.3)
+    np.testing.assert_allclose([x, y, z], point, atol=1e-12)
+    # 0.3 - 2.5 wrapped into [-pi/2, pi/2): the axis has no direction.
+    assert phi == pytest.approx(0.3 - 2.5 + np.pi)
+
+
+def test_floor_grasps_land_on_the_object(write_box, private_cache):
+    entry = CorpusEntry("box.stl", str(write_box(extents=(0.04, 0.06, 0.05))))
+    tester = GraspTester(entry, JobParams())
+    view = tester.view(InPlanePose(yaw=0.4, offset=(0.02, 0.0)))
+    from gmd.schema.export import object_mask
+
+    mask = object_mask(view.depth, view.intrinsics, view.extrinsics)
+    rows, cols = np.nonzero(mask)
+    rng = np.random.default_rng(3)
+    centroid = floor_grasp(view, rng, 0.1, "centroid")
+    assert centroid["u"] == pytest.approx(cols.mean()) and centroid["v"] == pytest.approx(
+        rows.mean()
+    )
+    picked = [floor_grasp(view, rng, 0.1, "random_pixel") for _ in range(50)]
+    assert all(mask[int(g["v"]), int(g["u"])] for g in picked)
+    # Random pixels spread over the object, not its middle.
+    assert np.ptp([g["u"] for g in picked]) > 0.5 * np.ptp(cols)
+    assert len({round(g["angle"], 6) for g in picked}) == 50
+    with pytest.raises(ValueError, match="unknown floor"):
+        floor_grasp(view, rng, 0.1, "anywhere")

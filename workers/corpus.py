@@ -30,6 +30,9 @@ DEMO = "demo"  # the corpus name of the bundled demo set
 # and 27 more random_urdfs blobs. Objects from random_urdfs 100 up stay unseen by it.
 REFERENCE = "reference"
 REFERENCE_OBJECTS = (*DEMO_OBJECTS, *(f"random_urdfs/{i:03d}/{i:03d}.urdf" for i in range(10, 37)))
+# The demo set's five everyday shapes alone: the quality experiment's household test objects.
+HOUSEHOLD = "household"
+HOUSEHOLD_OBJECTS = DEMO_OBJECTS[10:]
 
 
 class CorpusError(ValueError):
@@ -132,6 +135,11 @@ def reference_corpus() -> list[CorpusEntry]:
     return _pybullet_data_entries(REFERENCE_OBJECTS)
 
 
+def household_corpus() -> list[CorpusEntry]:
+    """The mug, duck, teddy, lego and jenga of pybullet_data (see HOUSEHOLD_OBJECTS)."""
+    return _pybullet_data_entries(HOUSEHOLD_OBJECTS)
+
+
 def _pybullet_data_entries(names) -> list[CorpusEntry]:
     import pybullet_data
 
@@ -153,7 +161,8 @@ def random_objects(first: int, count: int) -> list[CorpusEntry]:
 
 
 def locate_corpus(spec: str, root: str | Path | None = None) -> str:
-    """What a corpus name means: ``"demo"`` or ``"reference"`` (sets of pybullet_data), or
+    """What a corpus name means: ``"demo"``, ``"reference"`` or ``"household"`` (sets of
+    pybullet_data), or
     the absolute path of a directory or manifest.
 
     With ``root`` (a server's data root) the path is taken relative to it and must stay
@@ -177,7 +186,7 @@ def locate_corpus(spec: str, root: str | Path | None = None) -> str:
     return str(path)
 
 
-NAMED_CORPORA = {DEMO: demo_corpus, REFERENCE: reference_corpus}
+NAMED_CORPORA = {DEMO: demo_corpus, REFERENCE: reference_corpus, HOUSEHOLD: household_corpus}
 
 
 def open_corpus(

@@ -147,3 +147,56 @@ def write_generated(kind: str, count: int, seed: int, out: str | Path) -> Path:
     manifest = {"kind": kind, "seed": seed, "count": count, "objects": entries}
     (out / MANIFEST).write_text(json.dumps(manifest, indent=2))
     return out
+
+
+@dataclass(frozen=True)
+class GeneratedSpec:
+    """A generated corpus named on a command line: ``KIND[:COUNT[:SEED]]``, for example
+    ``adversarial:24:1`` (the count defaults to 20, the seed to 0)."""
+
+    kind: str
+    count: int = 20
+    seed: int = 0
+
+    @classmethod
+    def parse(cls, spec: str) -> GeneratedSpec | None:
+        """The spec, or None when ``spec`` does not name a generated kind.
+
+        Raises
+        ------
+        ValueError
+            when it names a kind but the count or seed is not a whole number, or the count
+            is below 1.
+        """
+        kind, *numbers = spec.split(":")
+        if kind not in KINDS:
+            return None
+        if len(numbers) > 2 or not all(n.lstrip("-").isdigit() for n in numbers):
+            raise ValueError(f"a generated corpus is KIND[:COUNT[:SEED]], not {spec!r}")
+        made = cls(kind, *(int(n) for n in numbers))
+        if made.count < 1:
+            raise ValueError(f"{spec!r}: a generated corpus needs at least one object")
+        return made
+
+    @property
+    def name(self) -> str:
+        """The directory name it is written to, unique per kind, count and seed."""
+        return f"{self.kind}-n{self.count}-s{self.seed}"
+
+    def write(self, parent: str | Path) -> Path:
+        """The corpus under ``parent``, written unless a complete copy is already there."""
+        out = Path(parent) / self.name
+        manifest = out / MANIFEST
+        if manifest.exists():
+            recorded = json.loads(manifest.read_text())
+            if all((out / o["path"]).exists() for o in recorded["objects"]):
+                return out
+        return write_generated(self.kind, self.count, self.seed, out)
+
+
+def generated_recipes(directory: str | Path) -> dict[str, str]:
+    """File name to recipe of a generated corpus (empty for a directory that is not one)."""
+    manifest = Path(directory) / MANIFEST
+    if not manifest.exists():
+        return {}
+    return {o["path"]: o["recipe"] for o in json.loads(manifest.read_text())["objects"]}

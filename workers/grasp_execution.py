@@ -59,6 +59,22 @@ class InPlanePose:
             float(yaw), (float(radius * np.cos(direction)), float(radius * np.sin(direction)))
         )
 
+    def to_object_frame(self, center: np.ndarray, phi: float) -> np.ndarray:
+        """A world grasp at this pose as the same grasp of the object in its prepared pose.
+
+        Parameters
+        ----------
+        center : (3,) float64, metres, world frame; phi : float, radians, world axis
+
+        Returns
+        -------
+        grasp : (4,) float64, x, y, z (metres, the prepared object's frame) and phi (radians
+            in [-pi/2, pi/2)): the table is level and the pose a turn about z with a shift,
+            so the height is unchanged
+        """
+        x, y = (np.asarray(center[:2], np.float64) - self.offset) @ self.matrix[:2, :2]
+        return np.array([x, y, float(center[2]), float(wrap_angle(phi - self.yaw))])
+
     @property
     def matrix(self) -> np.ndarray:
         """(4, 4) float64, the rigid transform from the prepared pose to this one."""
@@ -317,6 +333,39 @@ class GraspTester:
             [x, y, grasp_height(float(bounds[1, 2]), self.params.sampling, self.params.gripper)]
         )
 
+    def world_grasp(
+        self,
+        view: GraspView,
+        u: float,
+        v: float,
+        angle: float,
+        width_px: float,
+        jaw_px: float | None = None,
+    ) -> tuple[np.ndarray, float, float, float]:
+        """The world grasp ``execute`` runs for an image-space grasp (its rules there).
+
+        Returns
+        -------
+        center : (3,) float64, metres, world frame, on the grasp plane
+        phi : float, radians in [-pi/2, pi/2), the world axis
+        width : float, metres, the predicted opening on the plane
+        top : float, metres, the highest surface seen inside the rectangle (0: none)
+        """
+        gripper, depth = self.params.gripper, view.depth
+        center_uv = np.array([[u, v]], np.float64)
+        if jaw_px is None:
+            on_table = pixels_to_plane(center_uv, 0.0, view.intrinsics, view.extrinsics)
+            table_depth = project_points(on_table, view.intrinsics, view.extrinsics)[1][0]
+            jaw_px = gripper.finger_width * view.intrinsics[0, 0] / table_depth
+        rows, cols = rectangle_pixels(depth.shape, u, v, angle, width_px, jaw_px)
+        seen = surface_points(depth, rows, cols, view.intrinsics, view.extrinsics)
+        top = float(max(0.0, seen[:, 2].max())) if len(seen) else 0.0
+        height = grasp_height(top, self.params.sampling, gripper)
+        center, phi, width = back_project_grasp(
+            u, v, angle, width_px, height, view.intrinsics, view.extrinsics
+        )
+        return center, phi, width, top
+
     def execute(
         self,
         view: GraspView,
@@ -351,20 +400,8 @@ class GraspTester:
         -------
         outcome : GraspOutcome
         """
-        gripper, depth = self.params.gripper, view.depth
-        center_uv = np.array([[u, v]], np.float64)
-        if jaw_px is None:
-            on_table = pixels_to_plane(center_uv, 0.0, view.intrinsics, view.extrinsics)
-            table_depth = project_points(on_table, view.intrinsics, view.extrinsics)[1][0]
-            jaw_px = gripper.finger_width * view.intrinsics[0, 0] / table_depth
-        rows, cols = rectangle_pixels(depth.shape, u, v, angle, width_px, jaw_px)
-        seen = surface_points(depth, rows, cols, view.intrinsics, view.extrinsics)
-        top = float(max(0.0, seen[:, 2].max())) if len(seen) else 0.0
-        height = grasp_height(top, self.params.sampling, gripper)
-        center, phi, width = back_project_grasp(
-            u, v, angle, width_px, height, view.intrinsics, view.extrinsics
-        )
-        world = world_for(gripper)
+        center, phi, width, top = self.world_grasp(view, u, v, angle, width_px, jaw_px)
+        world = world_for(self.params.gripper)
         body_pose = view.pose.matrix @ self.prepared.body_pose
         collision, mass = self.prepared.collision_path, self.prepared.mass
         # Trials restore a saved state: the object is reloaded only when its pose changes.

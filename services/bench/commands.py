@@ -218,14 +218,34 @@ def _quality_parser(kinds) -> None:
     quality = kinds.add_parser(
         "quality",
         help="train a grasp network on hybrid, epsilon-only and sim-success-only labels; "
-        "test each on unseen objects (needs the train and plots extras)",
+        "test each on unseen objects in two simulators (needs the train and plots extras)",
     )
     quality.add_argument(
-        "--quick", action="store_true", help="4 objects, small images, 2 epochs (CI size)"
+        "--quick", action="store_true", help="5 objects, small images, 2 epochs (CI size)"
     )
-    quality.add_argument("--objects", type=int, default=None, help="random_urdfs objects (40)")
+    quality.add_argument(
+        "--train-corpus",
+        default=None,
+        help="training objects: a directory, a manifest, demo, household, reference, "
+        "random_urdfs:FIRST:COUNT or a generated kind KIND:COUNT:SEED, joined by + "
+        "(adversarial:24:1)",
+    )
+    quality.add_argument(
+        "--test-corpus",
+        default=None,
+        help="unseen test objects, as --train-corpus (adversarial:15:2+household); 'split' "
+        "holds out a quarter of the training corpus instead",
+    )
     quality.add_argument("--epochs", type=int, default=None, help="training epochs (30)")
-    quality.add_argument("--poses", type=int, default=None, help="attempts per test object (10)")
+    quality.add_argument(
+        "--poses", type=int, default=None, help="attempts per test object and seed (5)"
+    )
+    quality.add_argument(
+        "--label-sample",
+        type=int,
+        default=None,
+        help="grasps the judge labels per label cell for the label-level comparison (40)",
+    )
     quality.add_argument(
         "--seeds",
         default=None,
@@ -260,14 +280,18 @@ def _quality(args) -> int:
             raise ValueError(
                 f"--seeds takes comma-separated integers, got {args.seeds!r}"
             ) from None
-    if args.objects is not None:
-        changes["n_objects"] = args.objects
+    if args.train_corpus is not None:
+        changes["train_corpus"] = args.train_corpus
+    if args.test_corpus is not None:
+        changes["test_corpus"] = None if args.test_corpus == "split" else args.test_corpus
     if args.poses is not None:
         changes["poses"] = args.poses
+    if args.label_sample is not None:
+        changes["label_sample"] = args.label_sample
     if args.epochs is not None:
         changes["net"] = dataclasses.replace(params.net, epochs=args.epochs)
-    if any(v is not None and v < 1 for v in (args.objects, args.poses, args.epochs)):
-        raise ValueError("--objects, --poses and --epochs must be at least 1")
+    if any(v is not None and v < 1 for v in (args.poses, args.epochs, args.label_sample)):
+        raise ValueError("--poses, --epochs and --label-sample must be at least 1")
     params = dataclasses.replace(params, **changes)
 
     def log(message: str) -> None:
