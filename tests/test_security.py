@@ -357,7 +357,8 @@ def test_an_object_past_its_time_limit_fails_with_the_reason(private_cache):
     quick = dataclasses.replace(
         params, limits=LoadLimits(), sampling=dataclasses.replace(params.sampling, grid_step=0.05)
     )
-    assert process_object(demo_corpus()[0], quick, private_cache).row["status"] == "ok"
+    after = process_object(demo_corpus()[0], quick, private_cache).row
+    assert after["status"] == "ok", after["error"]
 
 
 # -- 6. gmd pull and a server that lies -------------------------------------------------------

@@ -598,8 +598,17 @@ def world_for(gripper: GripperSpec) -> PhysicsWorld:
     """This process's physics world for a gripper, created on first use."""
     world = _WORLDS.get(gripper)
     if world is None:
-        for other in _WORLDS.values():
-            other.close()
-        _WORLDS.clear()
+        discard_worlds()
         world = _WORLDS[gripper] = PhysicsWorld(gripper)
     return world
+
+
+def discard_worlds() -> None:
+    """Close this process's physics worlds; the next ``world_for`` starts a fresh one.
+
+    After an object fails mid-way (a time limit's signal can strike inside a trial or a
+    load), its world may hold a half-loaded object or a stale saved state.
+    """
+    for world in _WORLDS.values():
+        world.close()
+    _WORLDS.clear()

@@ -41,7 +41,7 @@ from gmd.workers.corpus import CorpusEntry
 from gmd.workers.gripper import PRESETS, GripperSpec
 from gmd.workers.meshes import LoadLimits, MeshRejected, load_mesh
 from gmd.workers.metrics import MetricParams, MetricStore, ObjectContext
-from gmd.workers.physics import INVALID_REASONS, TrialParams, world_for
+from gmd.workers.physics import INVALID_REASONS, TrialParams, discard_worlds, world_for
 from gmd.workers.preparation import PrepareParams, prepare_object
 from gmd.workers.rendering import CameraParams, renderer_for, sample_cameras
 from gmd.workers.sampling import Candidates, SamplingParams, sample_candidates
@@ -246,12 +246,14 @@ def process_object(
         with time_limit(params.limits.object_seconds):
             result = _annotate(entry, params, cache_dir, evaluators, row, seconds)
     except ObjectTimeout as error:
+        discard_worlds()
         row.update(status="failed", error=str(error))
         result = ObjectResult(row)
     except MeshRejected as error:
         row.update(status="failed", error=str(error))
         result = ObjectResult(row)
     except Exception as error:  # a bug or a native failure must not cost the shard
+        discard_worlds()
         last = traceback.extract_tb(error.__traceback__)[-1]
         row.update(
             status="failed",
