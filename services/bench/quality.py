@@ -401,7 +401,7 @@ def bench_quality(
     log("the judge labels a stratified sample of the grasps")
     mark = time.perf_counter()
     init_ray(workers, None)
-    grasps = distinct_grasps(dataset, epsilons, threshold["threshold"])
+    grasps = distinct_grasps(dataset, labellers)
     label_level = label_comparison(grasps, groups, entries, params, cache_dir)
     seconds["judge_labels"] = time.perf_counter() - mark
 
@@ -465,7 +465,9 @@ def bench_quality(
     return report
 
 
-def distinct_grasps(dataset, epsilons, threshold: float) -> dict[str, Any]:
+def distinct_grasps(
+    dataset, labellers: dict[str, Callable[[pa.Table], np.ndarray]]
+) -> dict[str, Any]:
     """Every distinct annotated grasp once, with its pose and each policy's label.
 
     Returns
@@ -482,9 +484,7 @@ def distinct_grasps(dataset, epsilons, threshold: float) -> dict[str, Any]:
     _, first = np.unique(keys, return_index=True)
     first = np.sort(first)
     rows = table.take(pa.array(first))
-    labels = {
-        name: labeller(rows) for name, labeller in policy_labellers(epsilons, threshold).items()
-    }
+    labels = {name: labeller(rows) for name, labeller in labellers.items()}
     return {
         "object_id": objects[first],
         "candidate_id": candidates[first],
