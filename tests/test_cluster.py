@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from gmd.services.store import sqlite_url
+from gmd.services.store import JobStore, sqlite_url
 
 from .helpers import QUICK_JOB
 
@@ -151,7 +151,11 @@ def test_a_job_submitted_over_rest_runs_on_the_cluster_as_compose_starts_it(clus
         assert coordinator.returncode == 0, coordinator.stderr[-3000:]
         with urllib.request.urlopen(f"{base}/v1/jobs/{job['id']}", timeout=60) as response:
             done = json.loads(response.read())
-        assert done["state"] == "succeeded", done
+        if done["state"] != "succeeded":  # say why: the job's error and each shard's
+            store = JobStore(sqlite_url(tmp_path / "jobs.db"))
+            shards = [(s.shard_id, s.state, s.error) for s in store.shards(job["id"])]
+            why = f"{done.get('error')}; shards {shards}"
+            raise AssertionError(f"{why}\n{coordinator.stderr[-3000:]}")
         assert done["objects_done"] == 2 and done["grasps"] > 0
     finally:
         api.terminate()

@@ -5,6 +5,7 @@ import trimesh
 from gmd.schema.conventions import project_points
 from gmd.workers.rendering import (
     CameraParams,
+    DepthRenderer,
     intrinsics_matrix,
     look_at_extrinsics,
     renderer_for,
@@ -59,6 +60,33 @@ def test_world_points_project_to_the_pixels_the_camera_model_says():
         top_center = plate.vertices[plate.vertices[:, 2] > 0.05].mean(axis=0)
         uv, z = project_points(top_center[None], K, E)
         assert depth[int(round(uv[0, 1])), int(round(uv[0, 0]))] == pytest.approx(z[0], abs=1e-3)
+
+
+def test_closing_or_dropping_a_renderer_leaves_the_others_of_the_process_working():
+    # pyrender's EGL platform terminated the display every renderer shares when one was
+    # deleted or collected (the labelling page's closes with its thread; a time limit can
+    # interrupt one being made), and the next object's render failed with EGL_BAD_DISPLAY.
+    import gc
+    import threading
+
+    E = look_at_extrinsics(np.array([0, 0, 0.6]), np.zeros(3), roll=0.0)
+    box = box_on_table((0.06, 0.06, 0.05))
+    before, _ = _render(box, E)
+
+    def render_and_close():
+        other = DepthRenderer(64, 48)
+        other.render(box, intrinsics_matrix(CameraParams(width=64, height=48))[None], E[None])
+        other.close()
+
+    worker = threading.Thread(target=render_and_close)
+    worker.start()
+    worker.join()
+    render_and_close()  # on this thread, whose current context is then none
+    dropped = DepthRenderer(32, 24)
+    del dropped
+    gc.collect()
+    after, _ = _render(box, E)
+    np.testing.assert_array_equal(after, before)
 
 
 def test_sampled_cameras_stay_within_ten_degrees_of_vertical():

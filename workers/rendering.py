@@ -104,7 +104,7 @@ class DepthRenderer:
             raise ImportError("rendering needs the 'pyrender' package and EGL") from error
         self.pyrender = pyrender
         self.width, self.height = width, height
-        self.renderer = pyrender.OffscreenRenderer(width, height)
+        self.renderer = _offscreen_renderer_class()(width, height)
 
     def render(
         self, mesh, intrinsics: np.ndarray, extrinsics: np.ndarray, table_size: float = 1.0
@@ -149,6 +149,51 @@ class DepthRenderer:
 
     def close(self) -> None:
         self.renderer.delete()
+
+
+@cache
+def _offscreen_renderer_class() -> type:
+    """pyrender's ``OffscreenRenderer``, except that its EGL platform never terminates EGL.
+
+    Every renderer of a process shares one EGL display, and pyrender's EGL platform
+    terminates that display when it is deleted or garbage-collected (say a renderer a time
+    limit interrupted while it was being made, or the labelling page's, closed with its
+    thread), which ends every other renderer's context: their next ``eglMakeCurrent`` fails
+    with EGL_BAD_DISPLAY (12296). These destroy their own context only.
+    """
+    import pyrender
+    from pyrender.platforms import egl
+    from pyrender.renderer import Renderer
+
+    class SharedDisplayPlatform(egl.EGLPlatform):
+        def delete_context(self) -> None:
+            from OpenGL.EGL import (
+                EGL_NO_CONTEXT,
+                EGL_NO_SURFACE,
+                eglDestroyContext,
+                eglMakeCurrent,
+            )
+
+            display, context = self._egl_display, self._egl_context
+            self._egl_display = self._egl_context = None
+            if display is not None and context is not None:
+                eglMakeCurrent(display, EGL_NO_SURFACE, EGL_NO_SURFACE, EGL_NO_CONTEXT)
+                eglDestroyContext(display, context)
+
+    class SharedDisplayRenderer(pyrender.OffscreenRenderer):
+        def _create(self) -> None:
+            if os.environ.get("PYOPENGL_PLATFORM") != "egl":
+                super()._create()  # OSMesa or a display: nothing shared to keep
+                return
+            device = egl.get_device_by_index(int(os.environ.get("EGL_DEVICE_ID", "0")))
+            self._platform = SharedDisplayPlatform(
+                self.viewport_width, self.viewport_height, device=device
+            )
+            self._platform.init_context()
+            self._platform.make_current()
+            self._renderer = Renderer(self.viewport_width, self.viewport_height)
+
+    return SharedDisplayRenderer
 
 
 @cache
