@@ -11,7 +11,9 @@ EGL_PACKAGES := libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libopengl0 libgbm1
 TEST_PACKAGES := chromium
 DEMO_OUT ?= demo-dataset
 # A 1 cm grid and 10 angles keep the demo to minutes on two cores; the paper's density is
-# `gmd run --demo` (5 mm, 20 angles), about 8x the candidates.
+# `gmd run --demo` (5 mm, 20 angles), about 8x the candidates. As every job, it labels at
+# most 24 of each object's coarse positives fully and keeps only labelled grasps
+# (--fill-in-budget; README "Two commands").
 DEMO_FLAGS ?= --grid-step 0.01 --angles 10
 
 .PHONY: demo test test-fast lint format system-deps test-system-deps clean

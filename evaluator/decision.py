@@ -9,6 +9,7 @@ metric vectors that are already known, such as those a client sends to ``/v1/eva
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -17,6 +18,11 @@ import numpy as np
 from gmd.schema.metrics import METRIC_GROUPS, METRIC_NAMES
 
 COARSE, FINE, PROVISIONAL = "coarse", "fine", "provisional"
+# Passed the coarse tree but left out of the job's fill-in budget: no label, never kept.
+UNLABELLED = "unlabelled"
+# Coarse positives a job fills in per object by default: at the paper's density about this
+# many fit 10 CPU-seconds an object (`gmd bench pipeline`, BENCHMARKS.md issue 19).
+DEFAULT_FILL_IN_BUDGET = 24
 
 
 @runtime_checkable
@@ -31,6 +37,18 @@ class MetricSource(Protocol):
 
     def complete(self, indices: np.ndarray) -> np.ndarray:
         """(len(indices), 36) float64, every metric of those candidates in registry order."""
+        ...
+
+
+@runtime_checkable
+class SettlingSource(MetricSource, Protocol):
+    """A source that runs a grasp's noisy trials only until its verdict is settled."""
+
+    def complete_until_settled(
+        self, indices: np.ndarray, accept: Callable[[np.ndarray], np.ndarray]
+    ) -> np.ndarray:
+        """(len(indices), 36) like ``complete``; ``accept`` maps (m, 36) metric vectors to
+        (m,) verdicts, and a grasp's noisy trials stop once no outcome left changes it."""
         ...
 
 
@@ -67,11 +85,12 @@ class Decision:
     ----------
     label : (n,) int8, 1 = positive
     stage : (n,) object, what decided: "coarse" (rejected by the tree), "fine" (passed the
-        tree, then judged by XGBoost and the SVM) or "provisional" (the rule without an
-        evaluator)
+        tree, then judged by XGBoost and the SVM), "provisional" (the rule without an
+        evaluator) or "unlabelled" (passed the tree, left out of the fill-in budget: label
+        0 but no verdict, never kept)
     rejected_by : (n,) object, for each negative the step that rejected it, "coarse" (the
         cheap screen) or "fine" (the expensive one), which balancing draws from; "" for
-        positives
+        positives and unlabelled grasps
     p_xgb, p_svm : (n,) float64, the fine models' probabilities, NaN where not asked
     requested : Counter group -> distinct candidates the decision asked that group for
     """

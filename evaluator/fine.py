@@ -174,6 +174,10 @@ class FineModel(ClassifierMixin, BaseEstimator):
         """(n,) bool, both models at or above their thresholds."""
         return (p_xgb >= self.xgb_threshold_) & (p_svm >= self.svm_threshold_)
 
+    def accept_vectors(self, X) -> np.ndarray:
+        """(n,) bool, both models' verdict on metric vectors (n, 36)."""
+        return self.accept(*self.model_probabilities(X))
+
     def predict_proba(self, X) -> np.ndarray:
         """(n, 2): the more doubtful model's probability, each model's rescaled so that its
         threshold sits at 0.5. So ``predict`` is exactly ``predict_proba(X)[:, 1] >= 0.5``,

@@ -26,6 +26,7 @@ import shutil
 import tempfile
 import zipfile
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +34,15 @@ import numpy as np
 from sklearn.base import BaseEstimator, ClassifierMixin
 from sklearn.utils.validation import check_is_fitted
 
-from gmd.evaluator.decision import COARSE, FINE, Decision, MetricSource, as_source
+from gmd.evaluator.decision import (
+    COARSE,
+    FINE,
+    UNLABELLED,
+    Decision,
+    MetricSource,
+    SettlingSource,
+    as_source,
+)
 from gmd.evaluator.fine import FineModel
 from gmd.evaluator.lazy import walk
 from gmd.evaluator.tree import LEAF, CostSensitiveTreeClassifier
@@ -243,23 +252,40 @@ class Evaluator(ClassifierMixin, BaseEstimator):
         check_is_fitted(self, "tree_")
         return self.tree_.predict(X) == 1
 
-    def decide(self, metrics: MetricSource | np.ndarray) -> Decision:
+    def decide(
+        self,
+        metrics: MetricSource | np.ndarray,
+        fill_in: Callable[[np.ndarray], np.ndarray] | None = None,
+        sequential: bool = True,
+    ) -> Decision:
         """Both stages over a metric source, or over known metric vectors (n, 36).
 
         The candidates walk the coarse tree level by level and a metric group is asked for
-        only where a node needs it; the candidates the tree passes get every metric (the
-        supplementary fill-in) and are judged by the fine model.
+        only where a node needs it. The candidates the tree passes get every metric (the
+        supplementary fill-in) and are judged by the fine model: all of them, or those
+        ``fill_in`` (passed indices -> the ones to fill in, a subset) picks, the others
+        left ``UNLABELLED``. With ``sequential``, a source that can run its noisy trials one
+        draw at a time (``SettlingSource``, the worker's store) stops them for a grasp once
+        its verdict is settled.
         """
         check_is_fitted(self, "tree_")
         source = as_source(metrics)
         n = len(source)
         walked = walk(self.tree_, list(METRIC_NAMES), FEATURE_GROUPS, n, source.group_values)
-        passed = np.flatnonzero(walked.label == 1)
+        coarse_positive = np.flatnonzero(walked.label == 1)
+        passed = coarse_positive if fill_in is None else np.sort(fill_in(coarse_positive))
+        if not np.isin(passed, coarse_positive).all():
+            raise ValueError("fill_in may choose only among the grasps the coarse tree passed")
         p_xgb, p_svm = np.full(n, np.nan), np.full(n, np.nan)
-        p_xgb[passed], p_svm[passed] = self.fine_.model_probabilities(source.complete(passed))
+        if sequential and isinstance(source, SettlingSource):
+            vectors = source.complete_until_settled(passed, self.fine_.accept_vectors)
+        else:
+            vectors = source.complete(passed)
+        p_xgb[passed], p_svm[passed] = self.fine_.model_probabilities(vectors)
         label = np.zeros(n, np.int8)
         label[passed] = self.fine_.accept(p_xgb[passed], p_svm[passed])
         stage = np.full(n, COARSE, object)
+        stage[coarse_positive] = UNLABELLED
         stage[passed] = FINE
         requested = Counter()
         for group in GROUP_SPECS:
@@ -267,7 +293,7 @@ class Evaluator(ClassifierMixin, BaseEstimator):
             asked[passed] = True
             if asked.any():
                 requested[group] = int(asked.sum())
-        rejected_by = np.where(label == 1, "", stage).astype(object)
+        rejected_by = np.where((label == 1) | (stage == UNLABELLED), "", stage).astype(object)
         return Decision(label, stage, rejected_by, p_xgb, p_svm, requested)
 
     def predict(self, X) -> np.ndarray:

@@ -369,7 +369,14 @@ GROUPS: tuple[GroupSpec, ...] = (
         "{angle_sigma_deg}°)), pad friction × U{friction_range} and mass × U{mass_range}. An "
         "invalid noisy trial counts as a failure.",
         [
-            ("robust_success_rate", "1", HIGHER, "fraction of noisy trials that succeed", DEXNET2),
+            (
+                "robust_success_rate",
+                "1",
+                HIGHER,
+                "fraction of the noisy trials run that succeed (a job stops them once they "
+                "cannot change the label; grasps.parquet `noisy_trials` says how many ran)",
+                DEXNET2,
+            ),
             ("robust_slip_mean", "m", LOWER, "mean `lift_slip` over the noisy trials", OURS),
         ],
     ),

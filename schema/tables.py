@@ -19,8 +19,9 @@ import pyarrow as pa
 from gmd.schema.metrics import METRIC_NAMES, METRIC_SPECS
 
 # 1.1: objects.cpu_seconds. 2.0: six metrics replaced (docs/metrics.md), width is the held
-# opening, objects count invalid trials and corrected widths.
-SCHEMA_VERSION = "2.0"
+# opening, objects count invalid trials and corrected widths. 2.1: grasps.noisy_trials,
+# objects.n_filled_in and n_unlabelled (the fill-in budget, sequential noisy trials).
+SCHEMA_VERSION = "2.1"
 
 # Stages that decide a label. ``provisional`` is the force-closure-and-sim-success rule
 # used until a trained evaluator labels; ``coarse`` and ``fine`` are the evaluator's stages.
@@ -61,6 +62,14 @@ _GRASP_FIELDS = [
     ),
     _field("p_xgb", pa.float32(), "", "fine model XGBoost probability", nullable=True),
     _field("p_svm", pa.float32(), "", "fine model SVM probability", nullable=True),
+    _field(
+        "noisy_trials",
+        pa.int8(),
+        "",
+        "noisy trials run, of robust_trials; fewer where the label was settled earlier "
+        "(robust_success_rate is over those run); null where none ran",
+        nullable=True,
+    ),
 ]
 
 GRASPS_SCHEMA = pa.schema(
@@ -93,6 +102,14 @@ OBJECTS_SCHEMA = pa.schema(
         _field("n_unique", pa.int64(), "", "distinct grasps after centring on contacts", True),
         _field("n_positive", pa.int64(), "", "positive grasps kept", True),
         _field("n_negative", pa.int64(), "", "negative grasps kept", True),
+        _field("n_filled_in", pa.int64(), "", "coarse positives fully labelled (fill-in)", True),
+        _field(
+            "n_unlabelled",
+            pa.int64(),
+            "",
+            "coarse positives beyond the fill-in budget: not labelled, not kept",
+            True,
+        ),
         _field("n_trials", pa.int64(), "", "physics trials run", True),
         _field("n_invalid_trials", pa.int64(), "", "trials that were not data", True),
         _field("invalid_reasons", pa.string(), "", "JSON: invalid trials by reason", True),
@@ -107,6 +124,8 @@ OBJECTS_SCHEMA = pa.schema(
 
 # Columns stored with nulls where the in-memory value is NaN ("not computed").
 _NULLABLE_FLOATS = frozenset((*METRIC_NAMES, "p_xgb", "p_svm"))
+# Counts held as floats in memory, NaN where there is none: a null integer on disk.
+_NULLABLE_COUNTS = frozenset(("noisy_trials",))
 
 
 def grasp_table(columns: Mapping[str, np.ndarray]) -> pa.Table:
@@ -126,6 +145,11 @@ def grasp_table(columns: Mapping[str, np.ndarray]) -> pa.Table:
         if name == "stage":
             array = pa.array(np.asarray(values).astype(str)).dictionary_encode()
             arrays.append(array.cast(schema_field.type))
+        elif name in _NULLABLE_COUNTS:
+            values = np.asarray(values, np.float64)
+            missing = np.isnan(values)
+            counts = np.where(missing, 0, values).astype(np.int64)
+            arrays.append(pa.array(counts, schema_field.type, mask=missing))
         elif name in _NULLABLE_FLOATS:
             values = np.asarray(values, np.float64)
             arrays.append(pa.array(values, schema_field.type, mask=np.isnan(values)))

@@ -18,6 +18,7 @@ import socket
 import sys
 from pathlib import Path
 
+from gmd.evaluator.decision import DEFAULT_FILL_IN_BUDGET
 from gmd.services import evaluator_cli
 from gmd.services.bench import commands as bench_commands
 from gmd.services.settings import Settings, load_settings
@@ -64,6 +65,14 @@ def _add_job_options(parser) -> None:
         default="default",
         help="evaluator directory, 'default' (the shipped one) or 'provisional' (force "
         "closure and simulated success, no evaluator)",
+    )
+    parser.add_argument(
+        "--fill-in-budget",
+        type=int,
+        default=DEFAULT_FILL_IN_BUDGET,
+        metavar="N",
+        help="coarse positives per object labelled fully, spread over position and angle; "
+        f"the rest are not kept; 0 for all ({DEFAULT_FILL_IN_BUDGET})",
     )
     parser.add_argument(
         "--exhaustive",
@@ -264,6 +273,7 @@ def _params_from_args(args):
         shard_size=args.shard_size,
         groups=_groups_from_args(args),
         evaluator=args.evaluator,
+        fill_in_budget=args.fill_in_budget,
     )
 
 

@@ -19,6 +19,29 @@ T = TypeVar("T")
 
 # The object store holds only task arguments put once (the job parameters) and summaries.
 LOCAL_OBJECT_STORE_BYTES = 256 * 1024 * 1024
+# Joining a cluster: a loaded head can fail to start the Ray client's server for a new
+# driver ("Initialization failure from server"); the next try usually finds it ready.
+CONNECT_ATTEMPTS, CONNECT_BACKOFF_SECONDS = 4, 5.0
+
+
+def with_retries(
+    connect: Callable[[], None],
+    attempts: int = CONNECT_ATTEMPTS,
+    backoff: float = CONNECT_BACKOFF_SECONDS,
+    between: Callable[[], None] = lambda: None,
+) -> None:
+    """Run ``connect`` until it does not raise ``ConnectionError``, at most ``attempts``
+    times, waiting ``backoff`` seconds, then twice that, ... and calling ``between`` after
+    each failure; the last failure is raised."""
+    for attempt in range(attempts):
+        try:
+            connect()
+            return
+        except ConnectionError:
+            if attempt == attempts - 1:
+                raise
+            between()
+            time.sleep(backoff * 2**attempt)
 
 
 def init_ray(workers: int | None, address: str | None) -> None:
@@ -38,7 +61,7 @@ def init_ray(workers: int | None, address: str | None) -> None:
             raise ValueError(
                 "--workers sets the CPUs of a local Ray; the cluster at the address has its own"
             )
-        ray.init(address=address, log_to_driver=False)
+        with_retries(lambda: ray.init(address=address, log_to_driver=False), between=ray.shutdown)
         return
     ray.init(
         address="local",

@@ -16,7 +16,7 @@ COARSE = dict(grid_step=0.03, n_angles=4)
 
 @pytest.fixture(scope="module")
 def report():
-    return bench_pipeline(n_objects=2, workers=1, cores=(2, 64), **COARSE)
+    return bench_pipeline(n_objects=2, workers=1, cores=(2, 64), baseline=1, **COARSE)
 
 
 def test_the_stages_account_for_the_workers_time(report):
@@ -48,6 +48,31 @@ def test_lazy_is_compared_with_exhaustive_and_the_corpus_is_projected(report):
     assert report["density"] == {"grid_step": 0.03, "n_angles": 4}
 
 
+def test_the_full_protocol_runs_side_by_side_on_the_first_objects(report):
+    full = report["full_protocol"]
+    assert full["objects"] == report["objects"][:1]
+    job, old = report["per_object"][0], full["per_object"][0]
+    # The same object and grasps: the budget and the sequential rule only ever skip trials.
+    assert old["grasps"] == job["grasps"] and old["trials"] >= job["trials"]
+    assert full["trial_ratio_median"] == pytest.approx(old["trials"] / max(job["trials"], 1))
+    assert report["fill_in_budget"] == 24 and report["sequential_trials"]
+    assert report["goal_met"] is False  # two objects are too few to claim the goal
+
+
+def test_a_corpus_runs_as_one_job_through_a_coordinator(tmp_path):
+    from gmd.services.bench.corpus_run import bench_corpus
+    from gmd.workers.pipeline import JobParams
+
+    params = JobParams.from_options(grid_step=0.03, angles=4, views=1, image_size=64)
+    report = bench_corpus(count=2, workers=1, out=str(tmp_path / "ds"), params=params)
+    assert report["job"]["state"] == "succeeded" and report["objects"] == 2
+    assert report["failed"] == len(report["failed_objects"]) == 0
+    assert report["dataset_bytes"] > 0 and report["objects_per_minute"] > 0
+    assert report["peak_rss_mb_per_worker"] and min(report["peak_rss_mb_per_worker"]) > 50
+    per_core = report["objects_per_minute"] / 1
+    assert report["projection"]["hours"] == pytest.approx(PAPER_CORPUS / (per_core * 64) / 60)
+
+
 def test_the_command_prints_and_writes_the_report(tmp_path, capsys):
     out = tmp_path / "pipeline.json"
     args = ["bench", "pipeline", "--objects", "1", "--workers", "1", "--cores", "8"]
@@ -57,3 +82,17 @@ def test_the_command_prints_and_writes_the_report(tmp_path, capsys):
     assert json.loads(out.read_text())["projection_paper_corpus"]["cores"].keys() == {"8"}
     assert main(["bench", "pipeline", "--cores", "8,x"]) == 2
     assert "--cores takes comma-separated integers" in capsys.readouterr().err
+
+
+def test_the_service_benchmark_runs_both_worker_counts_and_judges_its_goals():
+    from gmd.services.bench.service import bench_service
+
+    report = bench_service(n_objects=2, grid_step=0.03, n_angles=4, seconds=1.0)
+    one, two = report["throughput"]["1"], report["throughput"]["2"]
+    assert 0 < one["object_seconds"] and 0 < two["object_seconds"]
+    assert -0.01 < two["overhead_share"] < 1
+    assert report["speedup_2_over_1"] == pytest.approx(
+        two["objects_per_minute"] / one["objects_per_minute"]
+    )
+    assert report["goals"]["met"] is False  # two objects: too few to claim anything
+    assert report["api_latency"]["requests"] == 100

@@ -29,8 +29,6 @@ ALWAYS_DEFINED = {
     "approach_collision",
     "twist_success",
     "max_shake_level",
-    "robust_success_rate",
-    "closure_agreement",
 }
 # A coarse grid keeps each run to seconds; every object still has positives of both stages.
 QUICK = ["--grid-step", "0.02", "--angles", "6", "--views", "2", "--image-size", "160"]
@@ -54,10 +52,11 @@ def _run(capsys, *args):
 
 def test_demo_run_gives_positives_negatives_images_and_a_preview(ray_session, tmp_path, capsys):
     out = tmp_path / "demo"
-    code, summary, _ = _run(
-        capsys, "--demo", "--limit", "3", "--shard-size", "2", "--out", str(out), *QUICK
-    )
-    assert code == 0
+    # Every coarse positive filled in (no budget): each object has positives of both stages.
+    job = ["--demo", "--limit", "3", "--shard-size", "2", "--out", str(out), *QUICK]
+    job += ["--fill-in-budget", "0"]
+    code, summary, err = _run(capsys, *job)
+    assert code == 0, err
     assert summary["objects"] == 3 and summary["failed"] == 0
     assert summary["positives"] > 0 and summary["negatives"] > 0
     assert (out / "preview.png").stat().st_size > 0
@@ -71,6 +70,9 @@ def test_demo_run_gives_positives_negatives_images_and_a_preview(ray_session, tm
     assert (
         objects.column("n_positive").to_numpy() >= objects.column("n_negative").to_numpy()
     ).all()
+    assert objects.column("n_unlabelled").to_pylist() == [0, 0, 0]
+    filled = objects.column("n_filled_in").to_numpy()
+    assert (filled >= objects.column("n_positive").to_numpy()).all() and filled.min() > 0
     # Labelled by the shipped evaluator: coarse rejections, and fine decisions where the
     # coarse stage passed a grasp, which then has the fine probabilities and all metrics.
     stages = np.asarray(grasps.column("stage").to_pylist())
@@ -86,6 +88,12 @@ def test_demo_run_gives_positives_negatives_images_and_a_preview(ray_session, tm
     fine = grasps.filter(pa.array(stages == "fine"))
     for name in ALWAYS_DEFINED:
         assert fine.column(name).null_count == 0, name
+    # The noisy trials ran until they could not change the label: none where the rest of
+    # the metrics already settled it, and then the rate over them is undefined.
+    runs = fine.column("noisy_trials").to_numpy(zero_copy_only=False)
+    assert fine.column("noisy_trials").null_count == 0 and ((runs >= 0) & (runs <= 5)).all()
+    rate = fine.column("robust_success_rate").to_numpy(zero_copy_only=False)
+    assert np.array_equal(np.isnan(rate), runs == 0)
     # Negatives come from both stages.
     assert {"coarse", "fine"} <= set(stages[labels == 0])
     on_object = []
@@ -105,9 +113,7 @@ def test_demo_run_gives_positives_negatives_images_and_a_preview(ray_session, tm
     assert manifest["gripper"]["max_opening"] == 0.10
 
     # The same command again resumes: nothing is redone, nothing duplicated.
-    code, again, _ = _run(
-        capsys, "--demo", "--limit", "3", "--shard-size", "2", "--out", str(out), *QUICK
-    )
+    code, again, _ = _run(capsys, *job)
     assert code == 0
     assert again["shards_committed"] == 0 and again["shards_already_committed"] == 2
     assert again["grasps"] == summary["grasps"] and again["positives"] == summary["positives"]
@@ -237,14 +243,16 @@ def test_metrics_option_computes_only_the_groups_asked_for(ray_session, tmp_path
 
 
 @pytest.mark.bench
-def test_lazy_labels_equal_exhaustive_labels_with_fewer_trials():
+def test_the_jobs_labelling_runs_fewer_trials_than_the_full_protocol_and_says_how_it_differs():
     from gmd.services.bench.lazy import bench_lazy
 
-    report = bench_lazy(n_objects=1, grid_step=0.02, n_angles=6)
+    report = bench_lazy(n_objects=1, grid_step=0.02, n_angles=6, fill_in_budget=4)
     row = report["objects"][0]
-    # The lazy walk and the fill-in see exactly the metrics exhaustive mode computes.
-    assert report["label_agreement"] == 1.0
-    assert row["trials_lazy"] < row["trials_exhaustive"]
-    assert row["group_computations_lazy"] < row["group_computations_exhaustive"]
-    assert row["positives_lazy"] == row["positives_exhaustive"]
+    assert row["trials_job"] <= row["trials_sequential"] < row["trials_exhaustive"]
+    assert row["filled_in_job"] == min(4, row["coarse_positives"])
+    # Only the coarse positives are labelled by the sequential rule: the coarse stage sees
+    # the metrics exhaustive mode computes, so the rest agree exactly.
+    assert row["disagreements_all"] == row["disagreements_coarse_positives"]
+    assert 0.0 <= report["label_agreement_coarse_positives"] <= 1.0
+    assert row["noisy_trials_per_coarse_positive"] <= 5
     assert row["coarse_recall"] is None or 0.0 <= row["coarse_recall"] <= 1.0

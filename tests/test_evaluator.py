@@ -110,6 +110,30 @@ def test_the_lazy_decision_equals_the_full_one_and_asks_only_what_it_needs(train
     assert sum(source.asked.values()) < len(X) * len(GROUP_SPECS)
 
 
+def test_a_fill_in_budget_labels_only_the_chosen_coarse_positives_and_keeps_no_other(trained):
+    from gmd.workers.balance import balance
+
+    table, evaluator = trained
+    X = expert_metrics(table)
+    full = evaluator.decide(X)
+    passed = np.flatnonzero(full.stage == "fine")
+    chosen = passed[::3]
+    source = CountingSource(X)
+    budgeted = evaluator.decide(source, fill_in=lambda coarse_positive: coarse_positive[::3])
+    assert np.array_equal(np.flatnonzero(budgeted.stage == "fine"), chosen)
+    left_out = np.setdiff1d(passed, chosen)
+    assert set(budgeted.stage[left_out]) == {"unlabelled"}
+    # The chosen grasps get the labels they get without a budget; the rest no verdict.
+    assert np.array_equal(budgeted.label[chosen], full.label[chosen])
+    assert np.isnan(budgeted.p_xgb[left_out]).all() and (budgeted.rejected_by[left_out] == "").all()
+    # The fill-in computed every group for the chosen ones only.
+    assert source.asked["robust_trials"] == len(chosen)
+    keep = balance(budgeted.label, budgeted.rejected_by, np.random.default_rng(0))
+    assert not np.isin(left_out, keep).any() and budgeted.label.sum() > 0
+    with pytest.raises(ValueError, match="coarse tree passed"):
+        evaluator.decide(X, fill_in=lambda coarse_positive: np.arange(len(X)))
+
+
 def test_the_evaluator_and_the_fine_model_follow_scikit_learn(trained):
     table, evaluator = trained
     X, y = expert_metrics(table), table.column("label").to_numpy()

@@ -220,3 +220,38 @@ def test_a_jaw_enters_the_mug_where_its_convex_hull_is_solid(tmp_path, private_c
     pinched = concave["final_width"] < 0.025
     assert pinched.any()
     assert np.all(convex["approach_collision"][pinched] == 1.0)
+
+
+def test_noisy_trials_stop_once_they_cannot_change_the_verdict_and_agree_with_all_five(box):
+    # Grasps from the box's centre to beyond its edge: some hold under every draw, some
+    # under none, some under a few.
+    offsets = [(dx, 0.0) for dx in np.linspace(0.0, 0.03, 8)]
+    phis = [_short_axis(box) + np.pi / 2] * 8
+    rate = METRIC_NAMES.index("robust_success_rate")
+
+    def accept(X):  # a rule on the noisy trials alone, so settling is exact
+        return np.nan_to_num(X[:, rate], nan=0.0) >= 0.8
+
+    sequential, full = _store(box, offsets, phis, z=0.02), _store(box, offsets, phis, z=0.02)
+    everything = np.arange(len(offsets))
+    world = world_for(GRIPPER)
+    world.trial_counts.clear()
+    settled = sequential.complete_until_settled(everything, accept)
+    sequential_trials = world.trial_counts["trials"]
+    world.trial_counts.clear()
+    complete = full.complete(everything)
+    assert np.array_equal(accept(settled), accept(complete))
+    runs = sequential.aux["noisy_trials_aux"]
+    assert (runs >= 1).all() and (runs <= 5).all() and runs.sum() < 5 * len(offsets)
+    assert sequential_trials == runs.sum() + len(offsets)  # the noisy ones and each shake
+    assert world.trial_counts["trials"] == 6 * len(offsets)
+    # A grasp that ran every draw has the full protocol's values.
+    five = runs == 5
+    np.testing.assert_array_equal(settled[five, rate], complete[five, rate])
+
+    never = _store(box, offsets, phis, z=0.02)
+    world.trial_counts.clear()
+    never.complete_until_settled(everything, lambda X: np.zeros(len(X), bool))
+    assert world.trial_counts["trials"] == len(offsets)  # no noisy trial can change "no"
+    assert np.isnan(never.values["robust_success_rate"]).all()
+    assert (never.aux["noisy_trials_aux"] == 0).all()

@@ -4,7 +4,7 @@ import time
 
 import pytest
 
-from gmd.services.raytasks import BoundedTasks
+from gmd.services.raytasks import BoundedTasks, with_retries
 
 
 @pytest.fixture
@@ -78,3 +78,26 @@ def test_a_task_past_its_timeout_is_cancelled_and_reported(ray_session, slow_squ
     assert outcomes[0.1].value == 0.1
     assert isinstance(outcomes[120.0].error, TaskTimedOut)
     assert "longer than 2 s" in str(outcomes[120.0].error)
+
+
+def test_joining_a_cluster_is_retried_after_a_connection_failure_and_other_errors_are_not():
+    tries, cleaned = [], []
+
+    def flaky(failures, error=ConnectionAbortedError("Initialization failure from server")):
+        def connect():
+            tries.append(1)
+            if len(tries) <= failures:
+                raise error
+
+        return connect
+
+    with_retries(flaky(2), attempts=4, backoff=0.001, between=lambda: cleaned.append(1))
+    assert len(tries) == 3 and len(cleaned) == 2
+    tries.clear()
+    with pytest.raises(ConnectionAbortedError):
+        with_retries(flaky(9), attempts=3, backoff=0.001)
+    assert len(tries) == 3
+    tries.clear()
+    with pytest.raises(ValueError):  # not a connection problem: no second try
+        with_retries(flaky(9, ValueError("bad address")), attempts=3, backoff=0.001)
+    assert len(tries) == 1

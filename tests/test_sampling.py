@@ -94,3 +94,47 @@ def test_invalid_density_is_refused():
         SamplingParams(grid_step=0)
     with pytest.raises(ValueError, match="angle"):
         SamplingParams(n_angles=0)
+
+
+def test_the_fill_in_choice_spreads_over_position_and_angle():
+    from gmd.workers.sampling import diverse_subset
+
+    rng = np.random.default_rng(0)
+    # A dense 5 mm grid of centres times 20 angles, as a coarse stage passes them.
+    xs, ys = np.meshgrid(np.arange(0, 0.05, 0.005), np.arange(0, 0.03, 0.005))
+    centers = np.column_stack([xs.ravel(), ys.ravel(), np.full(xs.size, 0.02)])
+    phis = np.linspace(-np.pi / 2, np.pi / 2, 20, endpoint=False)
+    centers, phis = np.repeat(centers, len(phis), axis=0), np.tile(phis, len(xs.ravel()))
+    lever = 0.05
+
+    def closest_pair(chosen):
+        c, p = centers[chosen], phis[chosen]
+        turn = np.abs(p[:, None] - p[None]) % np.pi
+        turn = np.minimum(turn, np.pi - turn)
+        d = np.sqrt(((c[:, None] - c[None]) ** 2).sum(-1) + (lever * turn) ** 2)
+        return d[np.triu_indices(len(chosen), 1)].min()
+
+    chosen = diverse_subset(centers, phis, 16, lever, rng)
+    assert len(set(chosen.tolist())) == 16
+    at_random = [closest_pair(rng.choice(len(phis), 16, replace=False)) for _ in range(20)]
+    assert closest_pair(chosen) > max(at_random)
+    assert np.array_equal(diverse_subset(centers[:5], phis[:5], 16, lever, rng), np.arange(5))
+    # An axis turned by pi is the same grasp: of two such copies only one is chosen.
+    twins = diverse_subset(
+        np.zeros((3, 3)) + [[0, 0, 0], [0, 0, 0], [0.02, 0, 0]],
+        np.array([0.3, 0.3 - np.pi, 0.3]),
+        2,
+        lever,
+        np.random.default_rng(1),
+    )
+    assert 2 in twins
+    # Even coverage, not the outermost grasps first (farthest-point sampling's habit): the
+    # chosen grasps lie as far from the centre as the grasps do on average.
+    spread = [
+        np.linalg.norm(
+            centers[diverse_subset(centers, phis, 16, lever, rng)] - centers.mean(0), axis=1
+        ).mean()
+        for _ in range(10)
+    ]
+    population = np.linalg.norm(centers - centers.mean(0), axis=1).mean()
+    assert 0.8 * population < np.mean(spread) < 1.2 * population

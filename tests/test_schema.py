@@ -42,7 +42,7 @@ def _tables(n_images=2, n_grasps=3, rng=None):
             values = pa.array(["provisional"] * n).dictionary_encode().cast(field.type)
         elif field.name == "label":
             values = pa.array(rng.integers(0, 2, n), field.type)
-        elif field.name == "candidate_id":
+        elif field.name in ("candidate_id", "noisy_trials"):
             values = pa.array(np.arange(n), field.type)
         elif field.name in METRIC_NAMES and field.name != "grasp_width":
             values = pa.nulls(n, field.type)

@@ -200,6 +200,88 @@ class MetricStore:
         self.compute_all(GROUP_SPECS, indices)
         return self.matrix(indices)
 
+    def complete_until_settled(
+        self, indices: np.ndarray, accept: Callable[[np.ndarray], np.ndarray]
+    ) -> np.ndarray:
+        """(k, 36): every metric of ``indices``, the noisy trials run one draw at a time and
+        stopped for a grasp as soon as no outcome of its remaining draws changes the verdict.
+
+        Every other group is computed first (the nominal trial and the shake sequence
+        included). Before each draw, a grasp with s successes in r of N noisy trials is
+        settled when ``accept`` ((m, 36) metric vectors -> (m,) bool) gives one verdict
+        for its vector as it stands (the rate s/r, NaN before the first draw) and for every
+        success count it can still reach, s/N to (s + N - r)/N; the slip of the trials not
+        run is taken as the mean of those that were (else the nominal trial's). The slip is
+        the rule's approximation: `gmd bench sequential` measures how often its labels
+        differ from all N draws'. A settled grasp keeps the rate over the draws it ran
+        (``aux["noisy_trials_aux"]`` says how many).
+        """
+        indices = np.unique(np.asarray(indices, np.int64))
+        later = {"robust_trials", *_needing("robust_trials")}
+        self.compute_all([g for g in GROUP_SPECS if g not in later], indices)
+        todo = indices[~self.done["robust_trials"][indices]]
+        if len(todo):
+            started = time.perf_counter()
+            ctx = self.context
+            draws = trial_noises(ctx)
+            outcomes = NoisyOutcomes(len(todo), len(draws))
+            grasps = ctx.subset(todo)
+            open_rows = np.arange(len(todo))
+            for draw, noise in enumerate(draws):
+                open_rows = open_rows[~self._settled(todo, open_rows, outcomes, accept)]
+                if len(open_rows) == 0:
+                    break
+                run = ctx.world().run_trials(
+                    grasps.centers[open_rows], grasps.phis[open_rows], ctx.trial_params, noise=noise
+                )
+                outcomes.record(draw, open_rows, run)
+            self.seconds["robust_trials"] += time.perf_counter() - started
+            self.computed["robust_trials"] += len(todo)
+            self._store(todo, outcomes.metrics())
+            self.done["robust_trials"][todo] = True
+        self.compute_all(GROUP_SPECS, indices)
+        return self.matrix(indices)
+
+    def _settled(
+        self,
+        todo: np.ndarray,
+        rows: np.ndarray,
+        outcomes: NoisyOutcomes,
+        accept: Callable[[np.ndarray], np.ndarray],
+    ) -> np.ndarray:
+        """(len(rows),) bool: whether the remaining draws can no longer change the verdict."""
+        if len(rows) == 0:
+            return np.zeros(0, bool)
+        n_draws = outcomes.success.shape[1]
+        as_is = {k: v[rows] for k, v in outcomes.metrics().items()}
+        runs = outcomes.runs[rows]
+        successes = np.nansum(outcomes.success[rows], axis=1)
+        slip = np.where(
+            np.isfinite(as_is["robust_slip_mean"]),
+            as_is["robust_slip_mean"],
+            self.values["lift_slip"][todo[rows]],
+        )
+        # Variants per grasp: the vector as it stands, then every reachable final count.
+        owner, rate, slips = (
+            [np.arange(len(rows))],
+            [as_is["robust_success_rate"]],
+            [as_is["robust_slip_mean"]],
+        )
+        for extra in range(n_draws + 1):
+            reachable = extra <= n_draws - runs
+            owner.append(np.flatnonzero(reachable))
+            rate.append((successes[reachable] + extra) / n_draws)
+            slips.append(slip[reachable])
+        owner, rate, slips = map(np.concatenate, (owner, rate, slips))
+        candidates = todo[rows][owner]
+        values = {name: self.values[name][candidates] for name in METRIC_NAMES}
+        values["robust_success_rate"], values["robust_slip_mean"] = rate, slips
+        values.update(contrastive_values(values, self.aux["center_shift_aux"][candidates]))
+        verdict = np.asarray(accept(np.column_stack([values[n] for n in METRIC_NAMES])), bool)
+        accepted = np.bincount(owner, verdict, minlength=len(rows))
+        variants = np.bincount(owner, minlength=len(rows))
+        return (accepted == 0) | (accepted == variants)
+
     def known(self) -> MatrixSource:
         """What is computed so far, as a source that computes nothing more."""
         return MatrixSource(self.matrix())
@@ -210,6 +292,19 @@ class MetricStore:
             if name not in target:
                 target[name] = np.full(len(self), np.nan)
             target[name][indices] = values
+
+
+def _needing(group: str) -> set[str]:
+    """The groups that need ``group``, directly or through others."""
+    found: set[str] = set()
+    todo = [group]
+    while todo:
+        wanted = todo.pop()
+        for name, spec in GROUP_SPECS.items():
+            if wanted in spec.requires and name not in found:
+                found.add(name)
+                todo.append(name)
+    return found
 
 
 # -- the group functions ----------------------------------------------------------------------
@@ -332,30 +427,66 @@ def trial_noises(ctx: ObjectContext) -> list[TrialNoise]:
 def _robust_trials(
     ctx: ObjectContext, store: MetricStore, idx: np.ndarray
 ) -> dict[str, np.ndarray]:
+    outcomes = NoisyOutcomes(len(idx), ctx.metric_params.robust_trials)
     grasps = ctx.subset(idx)
     world = ctx.world()
-    runs = [
-        world.run_trials(grasps.centers, grasps.phis, ctx.trial_params, noise=noise)
-        for noise in trial_noises(ctx)
-    ]
-    slips = np.array([r["lift_slip"] for r in runs])
-    held = np.isfinite(slips).sum(axis=0)
+    for draw, noise in enumerate(trial_noises(ctx)):
+        run = world.run_trials(grasps.centers, grasps.phis, ctx.trial_params, noise=noise)
+        outcomes.record(draw, np.arange(len(idx)), run)
+    return outcomes.metrics()
+
+
+class NoisyOutcomes:
+    """The outcomes of the N noisy trials of some grasps, as far as they were run.
+
+    Attributes
+    ----------
+    success : (k, N) float64, 1 held, 0 dropped or invalid, NaN not run
+    slip : (k, N) float64, metres, ``lift_slip`` where the trial reached the hold
+    """
+
+    def __init__(self, k: int, draws: int):
+        self.success = np.full((k, draws), np.nan)
+        self.slip = np.full((k, draws), np.nan)
+
+    def record(self, draw: int, rows: np.ndarray, run: dict[str, np.ndarray]) -> None:
+        self.success[rows, draw] = run["sim_success"]
+        self.slip[rows, draw] = run["lift_slip"]
+
+    @property
+    def runs(self) -> np.ndarray:
+        """(k,) int64, the noisy trials run for each grasp."""
+        return np.isfinite(self.success).sum(axis=1)
+
+    def metrics(self) -> dict[str, np.ndarray]:
+        """The robust_trials group over the trials run (NaN for a grasp with none)."""
+        runs = self.runs
+        held = np.isfinite(self.slip).sum(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return {
+                # An invalid trial or one that touched the object on the way down is a failure.
+                "robust_success_rate": np.where(
+                    runs > 0, np.nansum(self.success, axis=1) / runs, np.nan
+                ),
+                "robust_slip_mean": np.where(
+                    held > 0, np.nansum(self.slip, axis=1) / np.maximum(held, 1), np.nan
+                ),
+                "noisy_trials_aux": runs.astype(np.float64),
+            }
+
+
+def contrastive_values(values: dict[str, np.ndarray], center_shift: np.ndarray) -> dict:
+    """The contrastive metrics from the priori and posteriori ones (arrays alike)."""
     return {
-        # An invalid trial or one that touched the object on the way down is a failure.
-        "robust_success_rate": np.mean([r["sim_success"] for r in runs], axis=0),
-        "robust_slip_mean": np.where(
-            held > 0, np.nansum(slips, axis=0) / np.maximum(held, 1), np.nan
-        ),
+        "width_discrepancy": np.abs(values["grasp_width"] - values["final_width"]),
+        "center_shift": center_shift,
+        "closure_agreement": np.abs(values["robust_force_closure"] - values["robust_success_rate"]),
     }
 
 
 def _contrastive(ctx: ObjectContext, store: MetricStore, idx: np.ndarray) -> dict[str, np.ndarray]:
-    v = store.values
-    return {
-        "width_discrepancy": np.abs(v["grasp_width"][idx] - v["final_width"][idx]),
-        "center_shift": store.aux["center_shift_aux"][idx],
-        "closure_agreement": np.abs(v["robust_force_closure"][idx] - v["robust_success_rate"][idx]),
-    }
+    values = {name: column[idx] for name, column in store.values.items()}
+    return contrastive_values(values, store.aux["center_shift_aux"][idx])
 
 
 GROUP_FUNCTIONS: dict[str, GroupFunction] = {

@@ -27,7 +27,13 @@ from typing import Any
 import numpy as np
 from pydantic import TypeAdapter, ValidationError
 
-from gmd.evaluator.decision import PROVISIONAL, Decision
+from gmd.evaluator.decision import (
+    DEFAULT_FILL_IN_BUDGET,
+    FINE,
+    PROVISIONAL,
+    UNLABELLED,
+    Decision,
+)
 from gmd.evaluator.model import Evaluator, default_evaluator_path
 from gmd.evaluator.provisional import ProvisionalRule
 from gmd.schema.conventions import project_grasps, wrap_angle
@@ -44,7 +50,7 @@ from gmd.workers.metrics import MetricParams, MetricStore, ObjectContext
 from gmd.workers.physics import INVALID_REASONS, TrialParams, discard_worlds, world_for
 from gmd.workers.preparation import PrepareParams, prepare_object
 from gmd.workers.rendering import CameraParams, renderer_for, sample_cameras
-from gmd.workers.sampling import Candidates, SamplingParams, sample_candidates
+from gmd.workers.sampling import Candidates, SamplingParams, diverse_subset, sample_candidates
 from gmd.workers.sandbox import SandboxLimits, run_sandboxed
 
 DEFAULT_EVALUATOR = "default"
@@ -69,6 +75,16 @@ class JobParams:
     # "default" (the shipped evaluator), an evaluator directory, or "provisional" (force
     # closure and nominal success, no evaluator).
     evaluator: str = DEFAULT_EVALUATOR
+    # Distinct grasps per object the evaluator's fill-in labels fully (every metric, the
+    # fine stage), spread evenly over the coarse positives (Poisson-disk sampling); the other
+    # coarse positives stay unlabelled and are not kept. 0: every coarse positive.
+    fill_in_budget: int = DEFAULT_FILL_IN_BUDGET
+    # Noisy trials one draw at a time, stopped once they cannot change a grasp's label.
+    sequential_trials: bool = True
+
+    def __post_init__(self) -> None:
+        if self.fill_in_budget < 0:
+            raise ValueError("fill_in_budget is a count of grasps (0 for no budget)")
 
     @property
     def exhaustive(self) -> bool:
@@ -109,6 +125,7 @@ class JobParams:
         shard_size: int = 4,
         groups: tuple[str, ...] = (),
         evaluator: str = DEFAULT_EVALUATOR,
+        fill_in_budget: int = DEFAULT_FILL_IN_BUDGET,
     ) -> JobParams:
         """A job from the options a person sets (``gmd run``, ``gmd submit``, ``POST /v1/jobs``).
 
@@ -130,6 +147,7 @@ class JobParams:
             shard_size=shard_size,
             groups=tuple(groups),
             evaluator=evaluator,
+            fill_in_budget=fill_in_budget,
         )
 
 
@@ -355,13 +373,20 @@ def grasps_metrics(
     return MetricStore(_context(entry, params, prepared, grasps))
 
 
-def label_grasps(store: MetricStore, params: JobParams, evaluators: Path | None = None) -> Decision:
+def label_grasps(
+    store: MetricStore,
+    params: JobParams,
+    evaluators: Path | None = None,
+    rng: np.random.Generator | None = None,
+) -> Decision:
     """Label every candidate of an object: the evaluator decides, lazily, over the store.
 
     Groups in ``params.groups`` are computed for every candidate first; the evaluator's
     lazy walk and fill-in then compute only what is still missing, so the labels are the
-    ones a plain job gives. The provisional rule, in such a run, labels by what was computed
-    and asks for nothing more.
+    ones a plain job gives. The fill-in covers at most ``params.fill_in_budget`` coarse
+    positives (exhaustive runs: all), chosen by ``fill_in_choice`` with ``rng`` (default:
+    the object's own generator). The provisional rule, in an exhaustive run, labels by what
+    was computed and asks for nothing more.
     """
     decider = evaluator_for(params.evaluator, evaluators)
     if isinstance(decider, ProvisionalRule):
@@ -370,7 +395,31 @@ def label_grasps(store: MetricStore, params: JobParams, evaluators: Path | None 
         store.compute_all(params.groups)
         if isinstance(decider, ProvisionalRule):
             return decider.decide(store.known())
-    return decider.decide(store)
+    if isinstance(decider, ProvisionalRule):
+        return decider.decide(store)
+    fill_in = None
+    if params.fill_in_budget and not params.exhaustive:
+        rng = rng or object_rng(params.seed, f"{store.context.object_id}\0fill-in")
+        fill_in = fill_in_choice(store.context.candidates, params, rng)
+    return decider.decide(store, fill_in=fill_in, sequential=params.sequential_trials)
+
+
+def fill_in_choice(candidates: Candidates, params: JobParams, rng: np.random.Generator):
+    """The fill-in's choice among an object's coarse positives: ``params.fill_in_budget`` of
+    them, spread evenly over position and angle (``diverse_subset``, with the half
+    opening as the angle's lever: the distance a finger tip moves)."""
+
+    def choose(passed: np.ndarray) -> np.ndarray:
+        chosen = diverse_subset(
+            candidates.centers[passed],
+            candidates.phis[passed],
+            params.fill_in_budget,
+            params.gripper.max_opening / 2,
+            rng,
+        )
+        return passed[chosen]
+
+    return choose
 
 
 def _annotate(
@@ -412,6 +461,8 @@ def _annotate(
         n_unique=len(candidates),
         n_positive=int(labels[keep].sum()),
         n_negative=int(len(keep) - labels[keep].sum()),
+        n_filled_in=int(np.sum(decided.stage == FINE)),
+        n_unlabelled=int(np.sum(decided.stage == UNLABELLED)),
         n_trials=trials["trials"],
         n_invalid_trials=sum(trials[reason] for reason in INVALID_REASONS),
         invalid_reasons=json.dumps({r: trials[r] for r in INVALID_REASONS if trials[r]}),
@@ -432,7 +483,7 @@ def _annotate(
         depth = renderer.render(prepared.mesh, intrinsics, extrinsics, params.camera.table_size)
     with timed(seconds, "project"):
         grasps = _image_rows(
-            params, candidates, sampled_id, keep, decided, metrics, intrinsics, extrinsics
+            params, candidates, sampled_id, keep, decided, store, intrinsics, extrinsics
         )
     return ObjectResult(
         row, depth, intrinsics, extrinsics, grasps, stage_seconds=seconds, group_candidates=computed
@@ -455,14 +506,17 @@ def _image_rows(
     sampled_id: np.ndarray,
     keep: np.ndarray,
     decided: Decision,
-    metrics: dict[str, np.ndarray],
+    store: MetricStore,
     intrinsics: np.ndarray,
     extrinsics: np.ndarray,
 ) -> dict[str, np.ndarray]:
     """grasps.parquet columns of the kept grasps, projected into every image."""
     gripper = params.gripper
     centers, phis = candidates.centers[keep], candidates.phis[keep]
+    metrics = store.values
     widths = stored_widths(metrics, gripper)[keep]
+    # NaN where the noisy trials never ran (a coarse negative): null on disk.
+    noisy_trials = store.aux.get("noisy_trials_aux", np.full(len(candidates), np.nan))
     columns: dict[str, list[np.ndarray]] = {}
     for image in range(len(extrinsics)):
         projected = project_grasps(
@@ -482,6 +536,7 @@ def _image_rows(
             "p_xgb": decided.p_xgb[keep],
             "p_svm": decided.p_svm[keep],
             **{name: metrics[name][keep] for name in METRIC_NAMES},
+            "noisy_trials": noisy_trials[keep],
         }
         for key, values in per_image.items():
             columns.setdefault(key, []).append(values)

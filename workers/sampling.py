@@ -135,3 +135,75 @@ def sample_candidates(
     z = grasp_height(float(bounds[1, 2]), params, gripper)
     centers = np.column_stack([xy[keep], np.full(int(keep.sum()), z)])
     return Candidates(centers=centers, phis=phis[keep])
+
+
+def grasp_distances(
+    centers: np.ndarray, phis: np.ndarray, center: np.ndarray, phi: float, lever: float
+) -> np.ndarray:
+    """(n,) distances of n grasps from one: ``sqrt(|c_a - c_b|^2 + (lever * dphi)^2)``, with
+    ``dphi`` the angle between the closing axes (an axis turned by pi is the same grasp)."""
+    turn = np.abs(phis - phi) % np.pi
+    turn = np.minimum(turn, np.pi - turn)
+    return np.sqrt(np.sum((centers - center) ** 2, axis=1) + (lever * turn) ** 2)
+
+
+def diverse_subset(
+    centers: np.ndarray,
+    phis: np.ndarray,
+    budget: int,
+    lever: float,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """Up to ``budget`` grasps spread evenly over position and angle (Poisson-disk sampling).
+
+    The grasps are visited in a random order and one is taken when it lies more than ``d``
+    from every grasp taken before (``grasp_distances``; ``lever``, m per radian, makes 1 cm
+    and the turn that moves a finger tip by 1 cm weigh alike); ``d`` is the largest spacing
+    at which such a pass takes twice the budget (bisection), and the first ``budget`` it
+    took are chosen. Unlike farthest-point sampling or a maximal packing, which take the
+    outermost grasps first, this covers the interior as evenly as the edges.
+
+    Parameters
+    ----------
+    centers : (n, 3) float64, metres
+    phis : (n,) float64, radians
+    budget : int, how many to choose (all n when n <= budget)
+
+    Returns
+    -------
+    chosen : (min(n, budget),) int64, indices into the n grasps
+    """
+    n = len(centers)
+    if n <= budget:
+        return np.arange(n, dtype=np.int64)
+    centers = np.asarray(centers, np.float64)
+    phis = np.asarray(phis, np.float64)
+    order = rng.permutation(n)
+
+    def spaced(spacing: float, wanted: int) -> list[int]:
+        taken: list[int] = []
+        nearest = np.full(n, np.inf)
+        for i in order:
+            if nearest[i] > spacing:
+                taken.append(int(i))
+                if len(taken) == wanted:
+                    break
+                nearest = np.minimum(
+                    nearest, grasp_distances(centers, phis, centers[i], phis[i], lever)
+                )
+        return taken
+
+    # The spacing at which the pass would take twice the budget: the first half of such a
+    # pass is spread out yet, unlike a maximal packing, not pushed to the edges.
+    wanted = min(n, 2 * budget)
+    low, high = 0.0, float(np.ptp(centers, axis=0).sum() + lever * np.pi)
+    best = spaced(low, wanted)
+    for _ in range(12):
+        middle = (low + high) / 2
+        taken = spaced(middle, wanted)
+        if len(taken) == wanted:
+            low, best = middle, taken
+        else:
+            high = middle
+    best = best[:budget]
+    return np.sort(np.asarray(best, np.int64))

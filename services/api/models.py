@@ -12,6 +12,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, Field
 
+from gmd.evaluator.decision import DEFAULT_FILL_IN_BUDGET
 from gmd.schema.files import redact_paths
 from gmd.services.store import FINISHED
 
@@ -61,6 +62,13 @@ class JobCreate(BaseModel):
         "registered (gmd evaluator install); never a path",
     )
     seed: int = Field(default=0, ge=0, le=2**32 - 1)
+    fill_in_budget: int = Field(
+        default=DEFAULT_FILL_IN_BUDGET,
+        ge=0,
+        le=100_000,
+        description="coarse positives per object labelled fully (spread over position and "
+        "angle); the others are not kept; 0 for all",
+    )
 
 
 class JobError(BaseModel):

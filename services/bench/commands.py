@@ -23,6 +23,7 @@ def register(commands) -> None:
     _pipeline_parser(kinds)
     _quality_parser(kinds)
     _approach_parser(kinds)
+    _corpus_parser(kinds)
 
 
 def _trials_parser(kinds) -> None:
@@ -114,6 +115,13 @@ def _lazy_parser(kinds) -> None:
     lazy.add_argument("--angles", type=int, default=10, help="grasp angles (10)")
     lazy.add_argument("--evaluator", default="default", help="evaluator directory")
     lazy.add_argument("--seed", type=int, default=0)
+    lazy.add_argument("--first", type=int, default=0, help="first demo object (0)")
+    lazy.add_argument(
+        "--fill-in-budget",
+        type=int,
+        default=None,
+        help="the job run's fill-in budget (default: the job default)",
+    )
     lazy.set_defaults(handler=_lazy)
 
 
@@ -122,7 +130,12 @@ def _lazy(args) -> int:
 
     if args.objects < 1:
         raise ValueError("--objects must be at least 1")
-    report = bench_lazy(args.objects, args.grid_step, args.angles, args.evaluator, args.seed)
+    from gmd.evaluator.decision import DEFAULT_FILL_IN_BUDGET
+
+    budget = DEFAULT_FILL_IN_BUDGET if args.fill_in_budget is None else args.fill_in_budget
+    report = bench_lazy(
+        args.objects, args.grid_step, args.angles, args.evaluator, args.seed, args.first, budget
+    )
     print(json.dumps(report, indent=2))
     return 0
 
@@ -131,7 +144,12 @@ def _service_parser(kinds) -> None:
     service = kinds.add_parser(
         "service", help="throughput with 1 and 2 workers, overhead, API latency at 100 rps"
     )
-    service.add_argument("--objects", type=int, default=6, help="demo objects (default 6)")
+    service.add_argument(
+        "--objects", type=int, default=24, help="random_urdfs objects (default 24)"
+    )
+    service.add_argument("--grid-step", type=float, default=0.005, help="m (paper: 0.005)")
+    service.add_argument("--angles", type=int, default=20, help="grasp angles (paper: 20)")
+    service.add_argument("--shard-size", type=int, default=1, help="objects per shard (1)")
     service.add_argument("--seconds", type=float, default=10.0, help="API load duration")
     service.set_defaults(handler=_service)
 
@@ -141,7 +159,8 @@ def _service(args) -> int:
 
     if args.objects < 2 or args.seconds <= 0:
         raise ValueError("--objects must be at least 2 and --seconds positive")
-    print(json.dumps(bench_service(args.objects, seconds=args.seconds), indent=2))
+    report = bench_service(args.objects, args.grid_step, args.angles, args.seconds, args.shard_size)
+    print(json.dumps(report, indent=2))
     return 0
 
 
@@ -191,6 +210,14 @@ def _pipeline_parser(kinds) -> None:
     pipeline.add_argument("--grid-step", type=float, default=None, help="m (paper: 0.005)")
     pipeline.add_argument("--angles", type=int, default=None, help="grasp angles (paper: 20)")
     pipeline.add_argument("--seed", type=int, default=0)
+    pipeline.add_argument(
+        "--baseline",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also run the first N objects with the full protocol (every coarse positive, "
+        "all noisy trials), side by side",
+    )
     pipeline.add_argument("--out", default=None, help="also write the JSON report here")
     pipeline.set_defaults(handler=_pipeline)
 
@@ -206,12 +233,49 @@ def _pipeline(args) -> int:
     if args.objects < 1 or args.workers < 1 or min(cores) < 1:
         raise ValueError("--objects, --workers and every --cores entry must be at least 1")
     report = bench_pipeline(
-        args.objects, args.workers, cores, args.exhaustive, args.grid_step, args.angles, args.seed
+        args.objects,
+        args.workers,
+        cores,
+        args.exhaustive,
+        args.grid_step,
+        args.angles,
+        args.seed,
+        min(args.baseline, args.objects),
     )
     if args.out:
         atomic_write_json(args.out, report)
     print(json.dumps(report, indent=2))
     return 0
+
+
+def _corpus_parser(kinds) -> None:
+    corpus = kinds.add_parser(
+        "corpus",
+        help="random_urdfs as one job through a coordinator: wall time, rate, failures, "
+        "memory per worker, dataset size, projection to the paper's corpus",
+    )
+    corpus.add_argument("--count", type=int, default=1000, help="first N objects (1000: all)")
+    corpus.add_argument("--workers", type=int, default=2, help="Ray workers (2)")
+    corpus.add_argument("--out", default=None, help="keep the dataset here")
+    corpus.add_argument("--grid-step", type=float, default=0.005, help="m (paper: 0.005)")
+    corpus.add_argument("--angles", type=int, default=20, help="grasp angles (paper: 20)")
+    corpus.add_argument("--report", default=None, help="also write the JSON report here")
+    corpus.set_defaults(handler=_corpus)
+
+
+def _corpus(args) -> int:
+    from gmd.schema.files import atomic_write_json
+    from gmd.services.bench.corpus_run import bench_corpus
+    from gmd.workers.pipeline import JobParams
+
+    if args.count < 1 or args.workers < 1:
+        raise ValueError("--count and --workers must be at least 1")
+    params = JobParams.from_options(grid_step=args.grid_step, angles=args.angles)
+    report = bench_corpus(args.count, args.workers, args.out, params)
+    if args.report:
+        atomic_write_json(args.report, report)
+    print(json.dumps(report, indent=2))
+    return 0 if report["job"]["state"] == "succeeded" else 1
 
 
 def _quality_parser(kinds) -> None:

@@ -1,4 +1,4 @@
-"""``gmd bench lazy``: the lazy evaluator against exhaustive metrics on the same objects."""
+"""``gmd bench lazy``: the job's labelling against the full protocol on the same objects."""
 
 from __future__ import annotations
 
@@ -9,11 +9,20 @@ from typing import Any
 
 import numpy as np
 
+from gmd.evaluator.decision import DEFAULT_FILL_IN_BUDGET, FINE
 from gmd.schema.metrics import GROUP_SPECS
 from gmd.services.bench import machine
 from gmd.workers.corpus import demo_corpus
-from gmd.workers.pipeline import JobParams, evaluator_for, label_grasps, object_metrics
+from gmd.workers.physics import world_for
+from gmd.workers.pipeline import (
+    JobParams,
+    evaluator_for,
+    label_grasps,
+    object_metrics,
+)
 from gmd.workers.sampling import SamplingParams
+
+RUNS = ("exhaustive", "sequential", "job")
 
 
 def bench_lazy(
@@ -22,104 +31,114 @@ def bench_lazy(
     n_angles: int = 10,
     evaluator: str = "default",
     seed: int = 0,
+    first: int = 0,
+    fill_in_budget: int = DEFAULT_FILL_IN_BUDGET,
 ) -> dict[str, Any]:
-    """The lazy evaluator against exhaustive metrics on the same demo objects, side by side.
+    """Three labellings of the same demo objects, side by side in this process.
 
-    Per object, in this process: (a) label lazily as ``gmd run`` does (the coarse tree asks
-    for groups only where needed, then fill-in and the fine stage for coarse positives); (b)
-    compute all 36 metrics for every candidate and label with the same evaluator. Reports
-    the group computations, physics trials and seconds of each, the coarse stage's recall
-    against the fine model's verdict on every grasp (exhaustive fine labels) and the
-    agreement of the final labels.
+    Per object: (a) ``exhaustive``, the full protocol: all 36 metrics for every candidate,
+    every noisy trial, then the evaluator; (b) ``sequential``: the lazy coarse walk, every
+    coarse positive filled in, its noisy trials stopped once they cannot change its label;
+    (c) ``job``: as a job labels by default, (b) within a fill-in budget of
+    ``fill_in_budget`` grasps. Reports trials and seconds of each, the coarse stage's recall
+    against the fine model's verdict on every grasp (the exhaustive metrics), and how often
+    (b)'s labels differ from (a)'s, over all grasps and over the coarse positives (what the
+    sequential rule decided).
     """
-    params = JobParams(
+    base = JobParams(
         sampling=SamplingParams(grid_step=grid_step, n_angles=n_angles),
         seed=seed,
         evaluator=evaluator,
     )
-    exhaustive_params = dataclasses.replace(params, groups=tuple(GROUP_SPECS))
+    jobs = {
+        "exhaustive": dataclasses.replace(base, groups=tuple(GROUP_SPECS), fill_in_budget=0),
+        "sequential": dataclasses.replace(base, fill_in_budget=0),
+        "job": dataclasses.replace(base, fill_in_budget=fill_in_budget),
+    }
     model = evaluator_for(evaluator)
+    world = world_for(base.gripper)
     rows = []
-    for entry in demo_corpus()[:n_objects]:
+    for entry in demo_corpus()[first : first + n_objects]:
         runs = {}
-        for name, job in (("lazy", params), ("exhaustive", exhaustive_params)):
+        for name, job in jobs.items():
             found = object_metrics(entry, job, None, {})
             store = found.store
+            world.trial_counts.clear()
             started = time.perf_counter()
             decided = label_grasps(store, job)
-            seconds = time.perf_counter() - started
             runs[name] = {
-                "seconds": seconds,
-                "group_computations": int(sum(store.computed.values())),
-                "trials": int(
-                    store.computed["trial"]
-                    + store.computed["shake"]
-                    + job.metrics.robust_trials * store.computed["robust_trials"]
-                ),
+                "seconds": time.perf_counter() - started,
+                "trials": int(world.trial_counts["trials"]),
                 "label": decided.label,
                 "stage": decided.stage,
+                "noisy": store.aux.get("noisy_trials_aux"),
             }
             if name == "exhaustive":
                 # The fine model's verdict on every grasp, as if there were no coarse stage.
-                runs[name]["fine_all"] = model.fine_.accept(
-                    *model.fine_.model_probabilities(store.matrix())
-                )
-        lazy, full = runs["lazy"], runs["exhaustive"]
+                runs[name]["fine_all"] = model.fine_.accept_vectors(store.matrix())
+        full, sequential, budgeted = (runs[name] for name in RUNS)
         truth = full["fine_all"]
-        passed = lazy["stage"] == "fine"
+        passed = sequential["stage"] == FINE
+        filled = budgeted["stage"] == FINE
+        noisy = sequential["noisy"][passed]
         rows.append(
             {
                 "object": entry.object_id,
                 "grasps": len(truth),
+                "coarse_positives": int(passed.sum()),
                 "positives_exhaustive": int(full["label"].sum()),
+                "positives_sequential": int(sequential["label"].sum()),
                 "fine_positives_without_coarse": int(truth.sum()),
-                "positives_lazy": int(lazy["label"].sum()),
-                "coarse_pass_rate": float(passed.mean()),
                 "coarse_recall": float(passed[truth].mean()) if truth.any() else None,
-                "label_agreement": float(np.mean(lazy["label"] == full["label"])),
+                "disagreements_all": int(np.sum(sequential["label"] != full["label"])),
+                "disagreements_coarse_positives": int(
+                    np.sum(sequential["label"][passed] != full["label"][passed])
+                ),
+                "noisy_trials_per_coarse_positive": float(noisy.mean()) if len(noisy) else None,
+                "filled_in_job": int(filled.sum()),
+                "positives_job": int(budgeted["label"].sum()),
+                "job_labels_differing_from_exhaustive": int(
+                    np.sum(budgeted["label"][filled] != full["label"][filled])
+                ),
                 **{
                     f"{key}_{name}": runs[name][key]
-                    for name in runs
-                    for key in ("seconds", "group_computations", "trials")
+                    for name in RUNS
+                    for key in ("seconds", "trials")
                 },
             }
         )
     total = {
         key: sum(r[key] for r in rows)
         for key in (
-            "seconds_lazy",
-            "seconds_exhaustive",
-            "trials_lazy",
-            "trials_exhaustive",
-            "group_computations_lazy",
-            "group_computations_exhaustive",
+            "grasps",
+            "coarse_positives",
+            "disagreements_all",
+            "disagreements_coarse_positives",
+            "filled_in_job",
+            "job_labels_differing_from_exhaustive",
+            *(f"{key}_{name}" for name in RUNS for key in ("seconds", "trials")),
         )
     }
     recalls = [r["coarse_recall"] for r in rows if r["coarse_recall"] is not None]
     truth_total = sum(r["fine_positives_without_coarse"] for r in rows)
+    recalled = sum(
+        r["coarse_recall"] * r["fine_positives_without_coarse"] for r in rows if r["coarse_recall"]
+    )
     return {
         "benchmark": "lazy",
         "date": datetime.date.today().isoformat(),
         "machine": machine(),
-        "command": f"gmd bench lazy --objects {n_objects} --grid-step {grid_step} "
-        f"--angles {n_angles}",
+        "command": f"gmd bench lazy --objects {n_objects} --first {first} --grid-step "
+        f"{grid_step} --angles {n_angles} --fill-in-budget {fill_in_budget}",
         "evaluator": {"id": model.evaluator_id_, "content_hash": model.content_hash_},
         "objects": rows,
         "totals": total,
-        "trials_ratio": total["trials_exhaustive"] / max(total["trials_lazy"], 1),
-        "seconds_ratio": total["seconds_exhaustive"] / max(total["seconds_lazy"], 1e-9),
-        "coarse_recall_pooled": (
-            sum(
-                r["coarse_recall"] * r["fine_positives_without_coarse"]
-                for r in rows
-                if r["coarse_recall"]
-            )
-            / truth_total
-            if truth_total
-            else None
-        ),
+        "trials_ratio_sequential": total["trials_exhaustive"] / max(total["trials_sequential"], 1),
+        "trials_ratio_job": total["trials_exhaustive"] / max(total["trials_job"], 1),
+        "seconds_ratio_job": total["seconds_exhaustive"] / max(total["seconds_job"], 1e-9),
+        "coarse_recall_pooled": recalled / truth_total if truth_total else None,
         "coarse_recall_per_object_min": min(recalls) if recalls else None,
-        "label_agreement": float(
-            sum(r["label_agreement"] * r["grasps"] for r in rows) / sum(r["grasps"] for r in rows)
-        ),
+        "label_agreement_all": 1 - total["disagreements_all"] / max(total["grasps"], 1),
+        "label_agreement_coarse_positives": 1
+        - total["disagreements_coarse_positives"] / max(total["coarse_positives"], 1),
     }

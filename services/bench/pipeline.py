@@ -82,8 +82,13 @@ def bench_pipeline(
     grid_step: float | None = None,
     n_angles: int | None = None,
     seed: int = 0,
+    baseline: int = 0,
 ) -> dict[str, Any]:
     """The cost of a job per object and per stage, at the paper's density by default.
+
+    ``baseline`` objects (the first ones) also run with the full protocol of before issue
+    19, side by side in the same pool: every coarse positive filled in (no budget) and all
+    five noisy trials for each.
 
         The first ``n_objects`` demo objects run in ``workers`` worker processes with an empty
         preparation cache, as a job's first sight of an object does: load
@@ -105,6 +110,10 @@ def bench_pipeline(
     )
     params = JobParams(sampling=sampling, seed=seed, shard_size=1)
     runs = {"lazy": params}
+    if baseline:
+        runs["full_protocol"] = dataclasses.replace(
+            params, fill_in_budget=0, sequential_trials=False
+        )
     if exhaustive:
         runs["exhaustive"] = dataclasses.replace(params, groups=tuple(GROUP_SPECS))
     entries = demo_corpus()[:n_objects]
@@ -117,7 +126,8 @@ def bench_pipeline(
             tempfile.TemporaryDirectory(prefix="gmd-bench-out-") as out,
             ProcessPoolExecutor(workers, mp_context=context) as pool,
         ):
-            futures = [pool.submit(_pipeline_task, e, job.to_dict(), cache, out) for e in entries]
+            chosen = entries[:baseline] if name == "full_protocol" else entries
+            futures = [pool.submit(_pipeline_task, e, job.to_dict(), cache, out) for e in chosen]
             measured[name] = [f.result() for f in futures]
     failed = [r for rows in measured.values() for r in rows if r["status"] != "ok"]
     if failed:
@@ -157,8 +167,12 @@ def bench_pipeline(
         "density": {"grid_step": sampling.grid_step, "n_angles": sampling.n_angles},
         "camera": {"views": params.camera.n_views, "size": params.camera.width},
         "evaluator": params.evaluator,
+        "fill_in_budget": params.fill_in_budget,
+        "sequential_trials": params.sequential_trials,
         "cpu_seconds_per_object": cpu,
         "goal_cpu_seconds_per_object": CPU_GOAL,
+        "goal_met": cpu["median"] <= CPU_GOAL and len(lazy) >= 10,
+        "full_protocol": _baseline_figures(lazy, measured.get("full_protocol")),
         "wall_seconds_per_object": spread(r["wall_seconds"] for r in lazy),
         "stage_share": shares,
         "stage_seconds_per_object": {k: v / len(lazy) for k, v in totals.items()},
@@ -177,6 +191,25 @@ def bench_pipeline(
     if "exhaustive" in measured:
         report["per_object_exhaustive"] = measured["exhaustive"]
     return report
+
+
+def _baseline_figures(lazy: list[dict], full: list[dict] | None) -> dict | None:
+    """The same objects with the full protocol: CPU-seconds and trials, and the ratios."""
+    if not full:
+        return None
+    pairs = [(row, lazy[k]) for k, row in enumerate(full)]
+    return {
+        "objects": [row["object"] for row, _ in pairs],
+        "cpu_seconds_per_object": statistics.median(row["cpu_seconds"] for row, _ in pairs),
+        "trials_per_object": statistics.median(row["trials"] for row, _ in pairs),
+        "cpu_ratio_median": statistics.median(
+            row["cpu_seconds"] / job["cpu_seconds"] for row, job in pairs
+        ),
+        "trial_ratio_median": statistics.median(
+            row["trials"] / max(job["trials"], 1) for row, job in pairs
+        ),
+        "per_object": full,
+    }
 
 
 def _per_worker_peaks(rows: list[dict]) -> dict[str, float]:

@@ -17,25 +17,33 @@ from typing import Any
 
 import httpx
 import numpy as np
+import pybullet_data
 
 from gmd.schema import open_dataset
 from gmd.services.bench import machine
 from gmd.services.coordinator import submit_job
 from gmd.services.store import JobStore, sqlite_url
-from gmd.workers.corpus import demo_corpus
+from gmd.workers.corpus import discover_corpus
 from gmd.workers.gripper import GripperSpec
 from gmd.workers.meshes import load_mesh
 from gmd.workers.pipeline import JobParams
 from gmd.workers.preparation import prepare_object
 
+SPEEDUP_GOAL, OVERHEAD_GOAL, GOAL_OBJECTS = 1.8, 0.05, 20
+
 
 def bench_service(
-    n_objects: int = 6, grid_step: float = 0.01, n_angles: int = 10, seconds: float = 10.0
+    n_objects: int = 24,
+    grid_step: float = 0.005,
+    n_angles: int = 20,
+    seconds: float = 10.0,
+    shard_size: int = 1,
 ) -> dict[str, Any]:
     """The factory's own costs, on this machine, in one run.
 
-    1. Throughput: the same job with 1 and then 2 local workers (``gmd run`` in a fresh
-       process each, the preparation cache warmed first so both see the same).
+    1. Throughput: the same job, the first ``n_objects`` of pybullet_data's random_urdfs at
+       the paper's density by default, with 1 and then 2 local workers (``gmd run`` in a
+       fresh process each, the preparation cache warmed first so both see the same).
     2. Overhead: the share of worker time not spent inside objects (Ray, the shard task's
        writing, the driver's commits), from the 2-worker run.
     3. API latency: ``gmd serve`` on localhost answering ``GET /v1/jobs/{id}`` at 100
@@ -44,11 +52,12 @@ def bench_service(
     work = Path(tempfile.mkdtemp(prefix="gmd-bench-service-"))
     cache = work / "cache"
     env = {**os.environ, "GMD_CACHE_DIR": str(cache), "RAY_AUTH_MODE": "disabled"}
-    for entry in demo_corpus()[:n_objects]:  # warm the cache: both runs skip preparation
+    corpus = Path(pybullet_data.getDataPath()) / "random_urdfs"
+    for entry in discover_corpus(corpus)[:n_objects]:  # warm the cache: runs skip preparing
         prepare_object(load_mesh(entry.path), GripperSpec(), cache_dir=cache / "prepared")
     gmd = [sys.executable, "-m", "gmd.services.cli"]
     job = [
-        "--demo",
+        str(corpus),
         "--limit",
         str(n_objects),
         "--grid-step",
@@ -60,7 +69,7 @@ def bench_service(
         "--image-size",
         "200",
         "--shard-size",
-        "1",
+        str(shard_size),
     ]
     runs = {}
     for workers in (1, 2):
@@ -84,14 +93,24 @@ def bench_service(
             "overhead_share": 1 - object_seconds / (workers * summary["seconds"]),
         }
 
+    speedup = runs[2]["objects_per_minute"] / runs[1]["objects_per_minute"]
     latency = _api_latency(work, env, gmd, seconds)
     return {
         "benchmark": "service",
         "date": datetime.date.today().isoformat(),
         "machine": machine(),
-        "command": f"gmd bench service --objects {n_objects}",
+        "command": f"gmd bench service --objects {n_objects} --grid-step {grid_step} "
+        f"--angles {n_angles} --shard-size {shard_size}",
         "throughput": {str(k): v for k, v in runs.items()},
-        "speedup_2_over_1": runs[2]["objects_per_minute"] / runs[1]["objects_per_minute"],
+        "speedup_2_over_1": speedup,
+        "goals": {
+            "speedup_at_least": SPEEDUP_GOAL,
+            "overhead_below": OVERHEAD_GOAL,
+            "objects_at_least": GOAL_OBJECTS,
+            "met": speedup >= SPEEDUP_GOAL
+            and runs[2]["overhead_share"] < OVERHEAD_GOAL
+            and n_objects >= GOAL_OBJECTS,
+        },
         "api_latency": latency,
     }
 

@@ -113,7 +113,9 @@ def _evaluate_grasps(entry: CorpusEntry, grasps: list[Grasp]) -> GraspsEvaluateP
     phis = np.array([g.phi for g in grasps], float)
     if not (np.isfinite(centers).all() and np.isfinite(phis).all()):
         raise HTTPException(400, "grasp poses must be finite")
-    params = JobParams()
+    # The grasps a client names are all labelled with the full protocol: no fill-in budget,
+    # all noisy trials (their metrics are returned too).
+    params = JobParams(fill_in_budget=0, sequential_trials=False)
     try:
         store = grasps_metrics(entry, params, centers, phis)
     except MeshRejected as error:

@@ -82,6 +82,7 @@ def _create_job(body: JobCreate, store: JobStore, settings: Settings, client: st
             seed=body.seed,
             shard_size=body.shard_size,
             evaluator=body.evaluator,
+            fill_in_budget=body.fill_in_budget,
         )
         if body.evaluator not in (DEFAULT_EVALUATOR, PROVISIONAL):
             if not (registry / body.evaluator).is_dir():
