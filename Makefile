@@ -11,10 +11,10 @@ EGL_PACKAGES := libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libopengl0 libgbm1
 TEST_PACKAGES := chromium
 DEMO_OUT ?= demo-dataset
 # A 1 cm grid and 10 angles keep the demo to minutes on two cores; the paper's density is
-# `gmd run --demo` (5 mm, 20 angles), about 8x the candidates. As every job, it labels at
-# most 24 of each object's coarse positives fully and keeps only labelled grasps
-# (--fill-in-budget; README "Two commands").
-DEMO_FLAGS ?= --grid-step 0.01 --angles 10
+# `gmd run --demo` (5 mm, 20 angles), about 8x the candidates. Unlike a job's default (24
+# of each object's coarse positives labelled, README "Two commands"), the demo labels every
+# coarse positive, so that its few objects show their positives.
+DEMO_FLAGS ?= --grid-step 0.01 --angles 10 --fill-in-budget 0
 
 .PHONY: demo test test-fast lint format system-deps test-system-deps clean
 

@@ -93,6 +93,8 @@ def small_dataset(ray_session, tmp_path_factory):
     out = base / "dataset"
     args = ["run", str(base / "corpus"), "--shard-size", "1", "--out", str(out)]
     args += ["--grid-step", "0.02", "--angles", "6", "--views", "2", "--image-size", "160"]
+    # Every coarse positive labelled: the default budget of 24 leaves 000 one positive here.
+    args += ["--fill-in-budget", "0"]
     with contextlib.redirect_stdout(io.StringIO()):
         assert main([*args, "--no-progress"]) == 0
     return out

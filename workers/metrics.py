@@ -212,7 +212,7 @@ class MetricStore:
         for its vector as it stands (the rate s/r, NaN before the first draw) and for every
         success count it can still reach, s/N to (s + N - r)/N; the slip of the trials not
         run is taken as the mean of those that were (else the nominal trial's). The slip is
-        the rule's approximation: `gmd bench sequential` measures how often its labels
+        the rule's approximation: `gmd bench lazy` measures how often its labels
         differ from all N draws'. A settled grasp keeps the rate over the draws it ran
         (``aux["noisy_trials_aux"]`` says how many).
         """
