@@ -377,15 +377,15 @@ def label_grasps(
     store: MetricStore,
     params: JobParams,
     evaluators: Path | None = None,
-    rng: np.random.Generator | None = None,
 ) -> Decision:
     """Label every candidate of an object: the evaluator decides, lazily, over the store.
 
     Groups in ``params.groups`` are computed for every candidate first; the evaluator's
     lazy walk and fill-in then compute only what is still missing, so the labels are the
     ones a plain job gives. The fill-in covers at most ``params.fill_in_budget`` coarse
-    positives (exhaustive runs: all), chosen by ``fill_in_choice`` with ``rng`` (default:
-    the object's own generator). The provisional rule, in an exhaustive run, labels by what
+    positives (exhaustive runs: all), chosen by ``fill_in_choice`` with a generator of the
+    object's own (so the choice does not depend on sharding or on other draws). The
+    provisional rule, in an exhaustive run, labels by what
     was computed and asks for nothing more.
     """
     decider = evaluator_for(params.evaluator, evaluators)
@@ -399,7 +399,7 @@ def label_grasps(
         return decider.decide(store)
     fill_in = None
     if params.fill_in_budget and not params.exhaustive:
-        rng = rng or object_rng(params.seed, f"{store.context.object_id}\0fill-in")
+        rng = object_rng(params.seed, f"{store.context.object_id}\0fill-in")
         fill_in = fill_in_choice(store.context.candidates, params, rng)
     return decider.decide(store, fill_in=fill_in, sequential=params.sequential_trials)
 
