@@ -204,10 +204,24 @@ class ShardWriter:
                     f"a shard's {schema.metadata[b'table'].decode()} table must be in "
                     "its schema: build it with gmd.schema.tables"
                 )
-        pq.write_table(grasps, self.path / "grasps.parquet")
-        pq.write_table(objects, self.path / "objects.parquet")
+        write_parquet(grasps, self.path / "grasps.parquet")
+        write_parquet(objects, self.path / "objects.parquet")
         fsync_tree(self.path)
         return self.path
+
+
+def write_parquet(table: pa.Table, path: Path) -> None:
+    """Write a table; an empty one as a file with its schema and no row group at all.
+
+    pyarrow writes an empty table as one row group of 0 rows, which readers that size their
+    batches by the first row group refuse (Hugging Face ``datasets``: "BatchSize must be
+    greater than 0"); a shard whose objects kept no grasp is common since the fill-in
+    budget (docs/evaluator.md).
+    """
+    if table.num_rows:
+        pq.write_table(table, path)
+    else:
+        pq.ParquetWriter(path, table.schema).close()
 
 
 def write_shard_files(

@@ -332,6 +332,9 @@ def _cmd_run(args) -> int:
         "shards_already_committed": progress.shards_skipped,
         "shards_failed": progress.shards_failed,
         "seconds": round(progress.elapsed, 1),
+        # Of which: starting Ray, and the shard tasks' wall time summed over tasks.
+        "ray_start_seconds": round(progress.ray_seconds, 2),
+        "task_seconds": round(progress.task_seconds, 2),
     }
     from gmd.schema.preview import draw_preview
 

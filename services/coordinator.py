@@ -48,6 +48,10 @@ class JobProgress:
     errors: list[dict[str, Any]] = field(default_factory=list)
     cancelled: bool = False
     lost_lease: bool = False  # another coordinator holds the job now
+    # Where the job's time went besides objects: starting or joining Ray, and the shard
+    # tasks' own wall time (their objects, the shard's writing) summed over tasks.
+    ray_seconds: float = 0.0
+    task_seconds: float = 0.0
 
     def add(self, counts: dict[str, int]) -> None:
         """Count a finished shard, from its summary or its manifest entry."""
@@ -143,7 +147,9 @@ def run_job(
     if on_progress:
         on_progress(progress)
 
+    ray_started = time.monotonic()
     init_ray(workers, address)
+    progress.ray_seconds = time.monotonic() - ray_started
     shard_task = ray.remote(
         num_cpus=1, max_calls=TASKS_PER_WORKER, max_retries=LOST_WORKER_RETRIES
     )(process_shard)
@@ -191,6 +197,7 @@ def run_job(
         if store is not None:
             store.commit_shard(job_id, shard_id, summary["counts"], summary["objects"])
         progress.add(summary["counts"])
+        progress.task_seconds += summary.get("seconds", 0.0)
         progress.errors.extend(o for o in summary["objects"] if o["status"] == "failed")
         if on_progress:
             on_progress(progress)

@@ -91,6 +91,11 @@ def test_the_service_benchmark_runs_both_worker_counts_and_judges_its_goals():
     one, two = report["throughput"]["1"], report["throughput"]["2"]
     assert 0 < one["object_seconds"] and 0 < two["object_seconds"]
     assert -0.01 < two["overhead_share"] < 1
+    for run in (one, two):
+        # The parts of the time outside objects add up to it, and Ray's start is in it.
+        parts = run["outside_objects"]
+        assert sum(parts.values()) == pytest.approx(run["overhead_share"])
+        assert parts["ray_start"] > 0 and parts["shard_writing"] > 0
     assert report["speedup_2_over_1"] == pytest.approx(
         two["objects_per_minute"] / one["objects_per_minute"]
     )

@@ -180,6 +180,28 @@ def test_other_readers_open_the_parquet_files(small_dataset, tmp_path, monkeypat
     assert datasets.load_dataset("parquet", data_files=objects, split="train").num_rows == 2
 
 
+def test_a_shard_that_kept_no_grasp_reads_beside_the_others(small_dataset, tmp_path, monkeypatch):
+    from pathlib import Path
+
+    from gmd.schema.writer import write_parquet
+
+    files = sorted(glob.glob(str(small_dataset / "shards" / "*" / "grasps.parquet")))
+    empty = tmp_path / "empty-grasps.parquet"
+    write_parquet(GRASPS_SCHEMA.empty_table(), Path(empty))
+    # No row group at all, the schema and its metadata kept.
+    assert pq.ParquetFile(empty).num_row_groups == 0
+    assert pq.read_schema(empty).equals(GRASPS_SCHEMA, check_metadata=True)
+    total = open_dataset(str(small_dataset)).grasps().num_rows
+    assert pads.dataset([*files, str(empty)], format="parquet").to_table().num_rows == total
+    monkeypatch.setenv("HF_HOME", str(tmp_path / "hf"))
+    monkeypatch.setenv("HF_DATASETS_OFFLINE", "1")
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    datasets = pytest.importorskip("datasets")
+    # pyarrow's own empty file (one row group of 0 rows) is what datasets refuses.
+    loaded = datasets.load_dataset("parquet", data_files=[*files, str(empty)], split="train")
+    assert loaded.num_rows == total
+
+
 def test_a_labeller_relabels_every_image_from_its_own_rows(small_dataset):
     def force_closure(rows):
         antipodal = rows.column("antipodal_angle").to_numpy(zero_copy_only=False)

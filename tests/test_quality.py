@@ -5,6 +5,7 @@ import json
 import math
 
 import numpy as np
+import pyarrow as pa
 import pytest
 
 torch = pytest.importorskip("torch")
@@ -14,14 +15,21 @@ from gmd.schema.loader import grasp_targets  # noqa: E402
 from gmd.services.bench.grasp_net import target_array, top_grasp, turn_and_mirror  # noqa: E402
 from gmd.services.bench.quality import (  # noqa: E402
     DOMAINS,
-    NAMES,
+    FLOORS,
+    PAPER_POLICIES,
     POLICIES,
     NetParams,
+    QualityParams,
     experiment_corpus,
     floor_grasp,
+    job_positives,
     label_cells,
+    label_overlap,
+    policy_labellers,
+    quality_goals,
     sign_test,
     stratified_share,
+    summarise_attempts,
     wilson_interval,
 )
 from gmd.services.cli import main  # noqa: E402
@@ -124,7 +132,8 @@ def test_bench_quality_quick_runs_end_to_end_with_all_policies_floors_and_domain
     code = main(["bench", "quality", "--quick", "--seeds", "0,1", "--out", str(out)])
     printed = capsys.readouterr().out
     assert code == 0
-    for name in (*NAMES, "seed 0 judge", "seed 1 pybullet", "judge accepts", "goal "):
+    names = (*POLICIES, *FLOORS)  # --quick trains a network on every policy
+    for name in (*names, "seed 0 judge", "seed 1 pybullet", "judge accepts", "goal "):
         assert name in printed
     report = json.loads((out / "quality.json").read_text())
     assert (out / "quality.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -144,22 +153,23 @@ def test_bench_quality_quick_runs_end_to_end_with_all_policies_floors_and_domain
         # Every model and floor was tried on the same attempts, in both domains.
         assert len(run["attempts"]) == len(test) * report["params"]["poses"]
         for domain in DOMAINS:
-            for name in NAMES:
+            assert list(run["simulated"][domain]["rates"]) == list(names)
+            for name in names:
                 summary = run["simulated"][domain]["rates"][name]
                 assert summary["successes"] == sum(a[domain][name] for a in run["attempts"])
         for attempt in run["attempts"]:
             assert set(attempt["judge_outcome"].values()) <= set(OUTCOMES)
             assert all(
-                attempt["judge"][n] == (attempt["judge_outcome"][n] == "held") for n in NAMES
+                attempt["judge"][n] == (attempt["judge_outcome"][n] == "held") for n in names
             )
-        # The three policies label the same grasps differently (else the experiment is moot).
-        assert len({run["training"][p]["positive_share"] for p in POLICIES}) == 3
+        # The paper's policies label the same grasps differently (else the experiment is moot).
+        assert len({run["training"][p]["positive_share"] for p in PAPER_POLICIES}) == 3
         for p in POLICIES:
             training = run["training"][p]
             assert training["loss_last_epoch"] < training["loss_first_epoch"]
     # The pooled figures are the runs' together.
     for domain in DOMAINS:
-        for name in NAMES:
+        for name in names:
             pooled = report["simulated"][domain]["rates"][name]
             per_run = [r["simulated"][domain]["rates"][name] for r in runs]
             assert pooled["attempts"] == sum(r["attempts"] for r in per_run)
@@ -169,6 +179,17 @@ def test_bench_quality_quick_runs_end_to_end_with_all_policies_floors_and_domain
     expected = weighted / sum(r["test_images"] for r in runs)
     assert report["jaccard"]["hybrid"]["epsilon"] == pytest.approx(expected)
     assert report["epsilon_threshold"]["threshold"] > 0
+    # The factory-default job labelled the same objects with fewer grasps filled in and
+    # fewer trials; its positives are counted against the full protocol's grasp by grasp.
+    full, factory = report["jobs"]["full"], report["jobs"]["factory"]
+    assert full["objects"] == factory["objects"] == 5
+    assert factory["filled_in"] <= min(full["filled_in"], 24 * 5)
+    assert factory["filled_in"] + factory["unlabelled"] == full["filled_in"]
+    assert factory["trials"] < full["trials"]
+    overlap = report["hybrid_against_job"]
+    assert overlap["both"] + overlap["job_only"] == factory["positives"]
+    agreement = report["label_level"]["policies"]["hybrid"]["agreement"]
+    assert overlap["grasps"] == agreement["grasps"]
     # The label-level comparison judged up to label_sample grasps of every non-empty cell.
     level = report["label_level"]
     cells = level["cells"].values()
@@ -219,11 +240,95 @@ def test_a_stratified_sample_weights_each_cell_by_its_size():
 
 def test_label_cells_give_each_policy_its_own_bit():
     labels = {
-        "hybrid": np.array([1, 0, 0, 1], np.int8),
-        "epsilon": np.array([0, 1, 0, 1], np.int8),
-        "sim_success": np.array([0, 0, 1, 1], np.int8),
+        "hybrid": np.array([1, 0, 0, 0, 1], np.int8),
+        "hybrid_job": np.array([0, 1, 0, 0, 1], np.int8),
+        "epsilon": np.array([0, 0, 1, 0, 1], np.int8),
+        "sim_success": np.array([0, 0, 0, 1, 1], np.int8),
     }
-    assert label_cells(labels).tolist() == [1, 2, 4, 7]
+    assert label_cells(labels).tolist() == [1, 2, 4, 8, 15]
+    assert label_overlap(labels) == {"both": 1, "full_only": 1, "job_only": 1, "grasps": 5}
+
+
+class _Grasps:
+    """A dataset's grasps table, all ``job_positives`` reads of a dataset."""
+
+    def __init__(self, **columns):
+        self.table = pa.table(columns)
+
+    def grasps(self):
+        return self.table
+
+
+def test_the_factory_jobs_positives_label_the_same_candidates_and_nothing_else():
+    full = _Grasps(
+        object_id=["a", "a", "a", "b"],
+        candidate_id=[0, 1, 2, 0],
+        x=[0.0, 0.01, 0.02, 0.0],
+        y=[0.0] * 4,
+        z=[0.05] * 4,
+        phi=[0.0, 0.5, 1.0, 0.0],
+    )
+    # The default job kept two grasps of a (one positive) and one of b (positive).
+    job = _Grasps(
+        object_id=["a", "a", "b"],
+        candidate_id=[2, 0, 0],
+        x=[0.02, 0.0, 0.0],
+        y=[0.0] * 3,
+        z=[0.05] * 3,
+        phi=[1.0, 0.0, 0.0],
+        label=[1, 0, 1],
+    )
+    positives = job_positives(full, job)
+    assert {o: ids.tolist() for o, ids in positives.items()} == {"a": [2], "b": [0]}
+    labeller = policy_labellers({}, 0.0, positives)["hybrid_job"]
+    rows = full.grasps().append_column("label", pa.array([0, 0, 0, 0]))
+    assert labeller(rows).tolist() == [0, 0, 1, 1]
+    # A grasp of the default job that is another pose than the same candidate's.
+    moved = _Grasps(**{**job.table.to_pydict(), "phi": [1.0, 0.3, 0.0]})
+    with pytest.raises(RuntimeError, match="sampled other candidates"):
+        job_positives(full, moved)
+
+
+def _attempts(names, successes):
+    rows = []
+    for k in range(len(successes[names[0]])):
+        outcome = {n: successes[n][k] for n in names}
+        rows.append({"judge": outcome, "pybullet": outcome})
+    return rows
+
+
+def test_goals_about_a_policy_no_network_was_trained_on_are_not_tested():
+    names = ["hybrid", "hybrid_job", *FLOORS]
+    won = {"hybrid": [1] * 10, "hybrid_job": [1] * 9 + [0], "centroid": [0] * 10}
+    won["random_pixel"] = [0] * 10
+    simulated = summarise_attempts(_attempts(names, won))
+    assert list(simulated["judge"]["rates"]) == names
+    assert set(simulated["judge"]["paired"]) == {
+        "hybrid vs hybrid_job",
+        "hybrid vs centroid",
+        "hybrid vs random_pixel",
+        "hybrid_job vs centroid",
+        "hybrid_job vs random_pixel",
+    }
+    goals = quality_goals(simulated, {"hybrid": {"hybrid": 0.8}, "hybrid_job": {}})
+    assert goals["hybrid_above_epsilon"] is None and goals["hybrid_above_sim_success"] is None
+    assert goals["trained_10_points_above_centroid"] is True
+    assert goals["hybrid_jaccard_at_least_paper"] is True
+    won["hybrid_job"] = [0] * 10
+    simulated = summarise_attempts(_attempts(names, won))
+    assert (
+        quality_goals(simulated, {"hybrid": {"hybrid": 0.5}})["trained_10_points_above_centroid"]
+        is False
+    )
+
+
+def test_trained_policies_are_checked_and_kept_in_one_order():
+    assert QualityParams(trained=("sim_success", "hybrid")).trained == ("hybrid", "sim_success")
+    for bad in ((), ("hybrid", "hybrid"), ("dexnet",)):
+        with pytest.raises(ValueError, match="distinct names"):
+            QualityParams(trained=bad)
+    with pytest.raises(ValueError, match="count of grasps"):
+        QualityParams(fill_in_budget=-1)
 
 
 def test_experiment_corpora_name_generated_objects_by_their_corpus(tmp_path):

@@ -556,8 +556,10 @@ def process_shard(
 
     Returns
     -------
-    summary : dict with ``shard_id``, ``temp_dir`` (to commit), ``counts`` and ``objects``
+    summary : dict with ``shard_id``, ``temp_dir`` (to commit), ``counts``, ``objects`` and
+        ``seconds`` (the task's wall time: its objects and the shard's writing)
     """
+    started = time.perf_counter()
     cache = Path(cache_dir) if cache_dir else None
     registry = Path(evaluators) if evaluators else None
     shard = _ShardBuilder(shard_id, params, dataset_root)
@@ -569,6 +571,7 @@ def process_shard(
         "temp_dir": str(temp_dir),
         "counts": counts,
         "objects": shard.summaries,
+        "seconds": time.perf_counter() - started,
     }
 
 

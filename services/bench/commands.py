@@ -315,6 +315,19 @@ def _quality_parser(kinds) -> None:
         default=None,
         help="comma-separated seeds, one split and training run each, pooled (0,1,2; --quick: 0)",
     )
+    quality.add_argument(
+        "--policies",
+        default=None,
+        help="comma-separated label policies to train a network on, of hybrid, hybrid_job, "
+        "epsilon, sim_success (hybrid,epsilon,sim_success); all four are compared at the "
+        "label level regardless",
+    )
+    quality.add_argument(
+        "--fill-in-budget",
+        type=int,
+        default=None,
+        help="the hybrid_job labels' fill-in budget per object (a job's default, 24)",
+    )
     quality.add_argument("--workers", type=int, default=None, help="CPUs of the local Ray")
     quality.add_argument("--cache-dir", default=None, help="preparation cache directory")
     quality.add_argument(
@@ -350,6 +363,10 @@ def _quality(args) -> int:
         changes["test_corpus"] = None if args.test_corpus == "split" else args.test_corpus
     if args.poses is not None:
         changes["poses"] = args.poses
+    if args.policies is not None:
+        changes["trained"] = tuple(p.strip() for p in args.policies.split(",") if p.strip())
+    if args.fill_in_budget is not None:
+        changes["fill_in_budget"] = args.fill_in_budget
     if args.label_sample is not None:
         changes["label_sample"] = args.label_sample
     if args.epochs is not None:

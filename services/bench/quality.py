@@ -3,25 +3,28 @@
 One job annotates a training corpus and an unseen test corpus once, with the metrics every
 policy needs computed for every grasp (by default generated adversarial objects with
 disjoint seeds, and the household objects among the test ones). The training images are
-labelled three ways from the same grasps:
+labelled four ways from the same grasps:
 
-- ``hybrid``: the factory's evaluator (coarse tree, then XGBoost and SVM), the ``label``
-  column;
+- ``hybrid``: the factory's evaluator (coarse tree, then XGBoost and SVM) under the full
+  protocol (every coarse positive filled in, all five noisy trials), the ``label`` column;
+- ``hybrid_job``: the same evaluator as a plain job runs it by default (noisy trials
+  stopped once they cannot change the label, the per-object fill-in budget): a second job
+  over the same objects and candidates, its positives;
 - ``epsilon``: Dex-Net 2.0's rule, robust ε-quality (the ``robust_epsilon`` metric) at or
   above a threshold, the best ROC point against the shipped reference set (the rule of the
   evaluator comparison, ``gmd evaluator report``);
 - ``sim_success``: Jacquard's rule, the nominal simulated trial succeeded.
 
 Before any training, the independent judge (``gmd.workers.judge``) labels a sample of the
-same grasps, stratified by the eight ways the three policies can label a grasp, and the
+same grasps, stratified by the ways the four policies can label a grasp, and the
 report gives the share of each policy's positives it accepts and of its negatives it
 rejects. Then the same network, from the same initial weights and batch order, is trained
-on each policy's labels and tested on the test objects by the rectangle metric against
-every policy's labels and by executing its top grasp at random in-plane poses in two
-domains: the MuJoCo judge with execution noise (another engine, other contacts, noise) and
-PyBullet's nominal trial. Two floors get the same attempts: the centre of the object's
-pixels with a random axis (``centroid``) and a random pixel of the object with a random
-axis (``random_pixel``).
+on the labels of each policy of ``QualityParams.trained`` and tested on the test objects
+by the rectangle metric against every policy's labels and by executing its top grasp at
+random in-plane poses in two domains: the MuJoCo judge with execution noise (another
+engine, other contacts, noise) and PyBullet's nominal trial. Two floors get the same
+attempts: the centre of the object's pixels with a random axis (``centroid``) and a random
+pixel of the object with a random axis (``random_pixel``).
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ import pyarrow.parquet as pq
 import pybullet_data
 from scipy.stats import binomtest, norm
 
+from gmd.evaluator.decision import DEFAULT_FILL_IN_BUDGET
 from gmd.evaluator.expert_set import default_reference_path
 from gmd.evaluator.training import best_roc_threshold
 from gmd.schema.evaluation import jaccard_accuracy
@@ -67,9 +71,13 @@ from gmd.workers.preparation import PrepareParams, default_cache_root
 from gmd.workers.rendering import CameraParams
 from gmd.workers.sampling import SamplingParams
 
-POLICIES = ("hybrid", "epsilon", "sim_success")
+# Every label policy: the label-level comparison covers them all.
+POLICIES = ("hybrid", "hybrid_job", "epsilon", "sim_success")
+# The networks trained by default: the paper's three policies (Table 3).
+PAPER_POLICIES = ("hybrid", "epsilon", "sim_success")
 FLOORS = ("centroid", "random_pixel")
-NAMES = (*POLICIES, *FLOORS)
+# A policy's letter in the name of a label cell ("hj--": positive for hybrid and hybrid_job).
+CELL_LETTERS = {"hybrid": "h", "hybrid_job": "j", "epsilon": "e", "sim_success": "s"}
 # The independent domain first: it is the one the goals are judged in.
 DOMAINS = ("judge", "pybullet")
 PAPER_JACCARD = 0.742  # GR-ConvNet trained and tested on the paper's own data
@@ -130,10 +138,14 @@ class QualityParams:
         them
     job_seed : the annotation job's seed; apart from ``seeds`` so that other training
         seeds reuse the annotated dataset
-    label_sample : grasps the judge labels per cell of the eight ways the three policies
-        can label a grasp (fewer where a cell has fewer), for the label-level comparison
+    label_sample : grasps the judge labels per cell of the ways the policies can label a
+        grasp (fewer where a cell has fewer), for the label-level comparison
     judge : the independent judge: its noise, its attempts per labelled grasp and its
         threshold for the label-level comparison; one attempt per test attempt
+    trained : the policies a network is trained on (every policy is compared at the
+        label level regardless); the paper's three by default
+    fill_in_budget : the ``hybrid_job`` labels' per-object fill-in budget (a plain job's
+        default)
     """
 
     train_corpus: str = "adversarial:24:1"
@@ -152,11 +164,26 @@ class QualityParams:
     job_seed: int = 0
     label_sample: int = 40
     judge: JudgeParams = field(default_factory=JudgeParams)
+    trained: tuple[str, ...] = PAPER_POLICIES
+    fill_in_budget: int = DEFAULT_FILL_IN_BUDGET
+
+    def __post_init__(self) -> None:
+        unknown = [p for p in self.trained if p not in POLICIES]
+        if unknown or not self.trained or len(set(self.trained)) < len(self.trained):
+            raise ValueError(
+                f"trained policies must be distinct names of {', '.join(POLICIES)}; "
+                f"got {', '.join(self.trained) or 'none'}"
+            )
+        if self.fill_in_budget < 0:
+            raise ValueError("fill_in_budget is a count of grasps (0 for no budget)")
+        # In POLICIES' order, so that a pair of models is always named the same way.
+        object.__setattr__(self, "trained", tuple(p for p in POLICIES if p in self.trained))
 
     @classmethod
     def quick(cls, **changes: Any) -> QualityParams:
-        """Five generated objects, coarse grids, small images, two epochs and a judge of
-        four attempts: every step of the full run in a few minutes on two cores."""
+        """Five generated objects, coarse grids, small images, two epochs, a judge of four
+        attempts and a network for every policy: every step of the full run in a few
+        minutes on two cores."""
         quick = cls(
             train_corpus="adversarial:3:11",
             test_corpus="adversarial:2:12",
@@ -169,12 +196,15 @@ class QualityParams:
             seeds=(0,),
             label_sample=2,
             judge=JudgeParams(attempts=4),
+            trained=POLICIES,
         )
         return dataclasses.replace(quick, **changes)
 
     def job_params(self) -> JobParams:
-        """The job: every grasp gets the groups the two single-metric policies need (the
-        hybrid labels are the lazy evaluator's, unchanged by them)."""
+        """The annotation job: every grasp gets the groups the two single-metric policies
+        need (the hybrid labels are the lazy evaluator's, unchanged by them), and the
+        evaluator's fill-in runs the full protocol (every coarse positive, all noisy
+        trials): the reference the cheaper ``hybrid_job`` labels are measured against."""
         camera = CameraParams(
             n_views=self.n_views,
             width=self.image_size,
@@ -188,6 +218,19 @@ class QualityParams:
             seed=self.job_seed,
             shard_size=1,
             groups=resolve_groups("robust_priori,trial"),
+            sequential_trials=False,
+        )
+
+    def factory_job_params(self) -> JobParams:
+        """The ``hybrid_job`` labels' job: the same objects, candidates and images as
+        ``job_params``, labelled as a plain job labels them by default (only what the
+        evaluator asks for, noisy trials stopped once they cannot change the label, at most
+        ``fill_in_budget`` grasps filled in per object)."""
+        return dataclasses.replace(
+            self.job_params(),
+            groups=(),
+            sequential_trials=True,
+            fill_in_budget=self.fill_in_budget,
         )
 
 
@@ -310,13 +353,83 @@ def robust_epsilons(
     return epsilons
 
 
+def job_positives(dataset, job_dataset) -> dict[str, np.ndarray]:
+    """Per object, the sorted candidate ids the factory-default job labels positive.
+
+    Raises
+    ------
+    RuntimeError
+        when a grasp the second job kept is not the annotation job's grasp of the same
+        candidate id (another pose): the two jobs must sample the same candidates.
+    """
+    columns = ["object_id", "candidate_id", "x", "y", "z", "phi", "label"]
+    full = dataset.grasps().select(columns[:-1])
+    pose_of = {
+        (o, c): p
+        for o, c, *p in zip(*(full.column(k).to_pylist() for k in columns[:-1]), strict=True)
+    }
+    kept = job_dataset.grasps().select(columns)
+    positives: dict[str, list[int]] = {}
+    for o, c, *pose, label in zip(*(kept.column(k).to_pylist() for k in columns), strict=True):
+        known = pose_of.get((o, c))
+        if known is None or not np.allclose(known, pose, atol=1e-9):
+            raise RuntimeError(
+                f"the factory-default job's grasp {c} of {o} is not the annotation job's "
+                f"({known} against {pose}): the two jobs sampled other candidates"
+            )
+        if label == 1:
+            positives.setdefault(o, []).append(c)
+    return {o: np.unique(np.asarray(ids, np.int64)) for o, ids in positives.items()}
+
+
+def job_costs(dataset) -> dict[str, Any]:
+    """A job's physics and CPU, summed over its annotated objects."""
+    table = dataset.objects()
+    table = table.filter(pc.equal(table["status"], "ok"))
+
+    def total(column: str) -> float:
+        return float(pc.sum(table[column]).as_py() or 0)
+
+    return {
+        "objects": table.num_rows,
+        "trials": int(total("n_trials")),
+        "cpu_seconds": total("cpu_seconds"),
+        "filled_in": int(total("n_filled_in")),
+        "unlabelled": int(total("n_unlabelled")),
+        "positives": int(total("n_positive")),
+    }
+
+
+def label_overlap(labels: dict[str, np.ndarray]) -> dict[str, int]:
+    """How the factory-default job's positives sit among the full protocol's, grasp by grasp."""
+    full, job = labels["hybrid"] == 1, labels["hybrid_job"] == 1
+    return {
+        "both": int((full & job).sum()),
+        "full_only": int((full & ~job).sum()),
+        "job_only": int((job & ~full).sum()),
+        "grasps": len(full),
+    }
+
+
 def policy_labellers(
-    epsilons: dict[str, tuple[np.ndarray, np.ndarray]], threshold: float
+    epsilons: dict[str, tuple[np.ndarray, np.ndarray]],
+    threshold: float,
+    job_positive_ids: dict[str, np.ndarray],
 ) -> dict[str, Callable[[pa.Table], np.ndarray]]:
     """Each policy as a ``GraspImageDataset`` labeller of one image's grasp rows."""
 
     def hybrid(rows: pa.Table) -> np.ndarray:
         return rows.column("label").to_numpy()
+
+    def hybrid_job(rows: pa.Table) -> np.ndarray:
+        objects = np.asarray(rows.column("object_id").to_pylist(), object)
+        candidates = rows.column("candidate_id").to_numpy()
+        labels = np.zeros(len(rows), np.int8)
+        for object_id in set(objects):
+            mine = objects == object_id
+            positive = job_positive_ids.get(object_id, np.zeros(0, np.int64))
+            labels[mine] = np.isin(candidates[mine], positive)
+        return labels
 
     def epsilon(rows: pa.Table) -> np.ndarray:
         objects = np.asarray(rows.column("object_id").to_pylist(), object)
@@ -332,7 +445,12 @@ def policy_labellers(
         success = rows.column("sim_success").to_numpy(zero_copy_only=False)
         return (np.nan_to_num(success.astype(np.float64)) == 1).astype(np.int8)
 
-    return {"hybrid": hybrid, "epsilon": epsilon, "sim_success": sim_success}
+    return {
+        "hybrid": hybrid,
+        "hybrid_job": hybrid_job,
+        "epsilon": epsilon,
+        "sim_success": sim_success,
+    }
 
 
 def wilson_interval(successes: int, n: int) -> tuple[float, float]:
@@ -360,9 +478,10 @@ def bench_quality(
 ) -> dict[str, Any]:
     """Run the experiment; write ``quality.json`` and ``quality.png`` into ``out_dir``.
 
-    The dataset goes to ``out_dir/dataset`` and is reused by a rerun with the same
-    parameters (its committed shards are skipped), so only training and testing repeat;
-    generated corpora are written to ``out_dir/corpora``.
+    The dataset goes to ``out_dir/dataset`` and the ``hybrid_job`` labels' to
+    ``out_dir/dataset-job``; both are reused by a rerun with the same parameters (their
+    committed shards are skipped), so only training and testing repeat; generated corpora
+    are written to ``out_dir/corpora``.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -385,6 +504,18 @@ def bench_quality(
     )
     seconds["annotate"] = time.perf_counter() - mark
     dataset = open_dataset(str(out_dir / "dataset"))
+
+    log("the same objects as a plain job labels them by default")
+    mark = time.perf_counter()
+    run_job(
+        list(entries.values()),
+        out_dir / "dataset-job",
+        params.factory_job_params(),
+        workers,
+        cache_dir=cache_dir,
+    )
+    seconds["annotate_job"] = time.perf_counter() - mark
+    job_dataset = open_dataset(str(out_dir / "dataset-job"))
     table = dataset.objects()
     ok = set(table.filter(pc.equal(table["status"], "ok")).column("object_id").to_pylist())
     failed = sorted(set(entries) - ok)
@@ -396,7 +527,9 @@ def bench_quality(
     threshold = epsilon_threshold()
     epsilons = robust_epsilons(dataset, entries, job)
     seconds["robust_epsilon"] = time.perf_counter() - mark
-    labellers = policy_labellers(epsilons, threshold["threshold"])
+    labellers = policy_labellers(
+        epsilons, threshold["threshold"], job_positives(dataset, job_dataset)
+    )
 
     log("the judge labels a stratified sample of the grasps")
     mark = time.perf_counter()
@@ -427,7 +560,7 @@ def bench_quality(
             labels: sum(r["jaccard"][model][labels] * r["test_images"] for r in runs) / images
             for labels in POLICIES
         }
-        for model in POLICIES
+        for model in params.trained
     }
     simulated = summarise_attempts(attempts)
     report = {
@@ -443,15 +576,18 @@ def bench_quality(
             "images": progress.images,
         },
         "epsilon_threshold": threshold,
+        "jobs": {"full": job_costs(dataset), "factory": job_costs(job_dataset)},
+        "hybrid_against_job": label_overlap(grasps["labels"]),
         "label_level": label_level,
         "difficulty": difficulty_by_group(grasps, groups, label_level),
         # Over every seed: attempts pooled, Jaccard weighted by each run's test images.
         "test_images": images,
+        "trained": list(params.trained),
         "training": {
             p: {
                 "positive_share": float(np.mean([r["training"][p]["positive_share"] for r in runs]))
             }
-            for p in POLICIES
+            for p in params.trained
         },
         "jaccard": jaccard,
         "simulated": simulated,
@@ -520,7 +656,7 @@ def judge_sampled_grasps(
 
 
 def label_cells(labels: dict[str, np.ndarray]) -> np.ndarray:
-    """(n,) int: which of the 2^3 ways the three policies label each grasp (bit k = policy k)."""
+    """(n,) int: which of the 2^k ways the k policies label each grasp (bit k = policy k)."""
     return sum(labels[name].astype(np.int64) << k for k, name in enumerate(POLICIES))
 
 
@@ -576,8 +712,8 @@ def label_comparison(
 ) -> dict[str, Any]:
     """Each policy's labels against the judge's on the same grasps, before any training.
 
-    ``params.label_sample`` grasps of each of the eight cells (how the three policies label
-    a grasp) are drawn at random and judged (``params.judge.attempts`` noisy attempts,
+    ``params.label_sample`` grasps of each non-empty cell (how the policies label a grasp)
+    are drawn at random and judged (``params.judge.attempts`` noisy attempts,
     accepted at its ``success_threshold``), one Ray task per object. For every policy the
     report estimates, over all annotated grasps, the share of its positives the judge
     accepts, the share of its negatives the judge rejects, and its agreement with the judge.
@@ -638,7 +774,7 @@ def label_comparison(
         "policies": policies,
         "judge_positive_share": stratified_share(cells, sampled, accepted, every),
         "cells": {
-            "".join(name[0] if c >> k & 1 else "-" for k, name in enumerate(POLICIES)): {
+            "".join(CELL_LETTERS[p] if c >> k & 1 else "-" for k, p in enumerate(POLICIES)): {
                 "grasps": int((cells == c).sum()),
                 "judged": int((cells[sampled] == c).sum()),
                 "accepted": int(accepted[cells[sampled] == c].sum()),
@@ -692,8 +828,8 @@ def _one_run(
     cache_dir: str | None,
     log: Callable[[str], None],
 ) -> dict[str, Any]:
-    """One run: three networks trained on the split's training objects, both tests run on
-    its test objects."""
+    """One run: a network trained on each of ``params.trained``'s labels of the split's
+    training objects, both tests run on its test objects."""
     from gmd.services.bench.grasp_net import (
         network_input,
         predict_maps,
@@ -720,10 +856,11 @@ def _one_run(
         name: {policy: _relabelled(dataset, split[name], labellers[policy]) for policy in POLICIES}
         for name in images
     }
+    # The jaw is every grasp's, whatever its label: any policy's rows give it.
     jaw_px = float(np.median(np.concatenate([g.jaw for g in labelled["train"]["hybrid"]])))
 
     models, training = {}, {}
-    for policy in POLICIES:
+    for policy in params.trained:
         grasps = labelled["train"][policy]
         targets = np.stack([target_array(grasp_targets(g, shape), net_params) for g in grasps])
         log(f"training on {policy} labels: {len(targets)} images, {net_params.epochs} epochs")
@@ -739,16 +876,16 @@ def _one_run(
         }
 
     log("rectangle metric on the unseen objects")
-    predicted_maps = {p: predict_maps(models[p], inputs["test"]) for p in POLICIES}
+    predicted_maps = {p: predict_maps(models[p], inputs["test"]) for p in params.trained}
     predictions = {
-        p: [top_grasp(m, net_params, jaw_px) for m in predicted_maps[p]] for p in POLICIES
+        p: [top_grasp(m, net_params, jaw_px) for m in predicted_maps[p]] for p in params.trained
     }
     jaccard = {
         model: {
             labels: jaccard_accuracy(predictions[model], labelled["test"][labels])
             for labels in POLICIES
         }
-        for model in POLICIES
+        for model in params.trained
     }
 
     log(f"simulated grasps: {len(split['test'])} objects x {params.poses} poses x 2 domains")
@@ -823,8 +960,8 @@ def simulated_attempts(
     Returns
     -------
     attempts : one dict per (object, pose): ``seed``, ``object_id``, ``pose`` (yaw, offset),
-        and per domain (``judge``, ``pybullet``) 0/1 success per name of NAMES, with the
-        judge's outcome per name under ``judge_outcome``
+        and per domain (``judge``, ``pybullet``) 0/1 success per model (``models``' order)
+        and floor, with the judge's outcome per name under ``judge_outcome``
     """
     import ray
 
@@ -899,15 +1036,22 @@ def execute_attempts(
     return rows
 
 
+def attempt_names(attempts: list[dict[str, Any]]) -> list[str]:
+    """The models and then the floors the attempts tried, in their order."""
+    return list(attempts[0]["judge"]) if attempts else list(FLOORS)
+
+
 def summarise_attempts(attempts: list[dict[str, Any]]) -> dict[str, Any]:
     """Per domain: success rate with its 95 % Wilson interval per model and floor, every
     pair (a trained policy against any name after it) on the same attempts (wins, losses,
     exact sign test), and the success rate per group of objects."""
+    names = attempt_names(attempts)
+    models = [n for n in names if n not in FLOORS]
     summary: dict[str, Any] = {}
     for domain in DOMAINS:
-        outcomes = {name: np.array([a[domain][name] for a in attempts], int) for name in NAMES}
+        outcomes = {name: np.array([a[domain][name] for a in attempts], int) for name in names}
         rates = {}
-        for name in NAMES:
+        for name in names:
             low, high = wilson_interval(int(outcomes[name].sum()), len(outcomes[name]))
             rates[name] = {
                 "successes": int(outcomes[name].sum()),
@@ -916,8 +1060,8 @@ def summarise_attempts(attempts: list[dict[str, Any]]) -> dict[str, Any]:
                 "interval_95": [low, high],
             }
         paired = {}
-        for i, first in enumerate(POLICIES):
-            for second in NAMES[i + 1 :]:
+        for i, first in enumerate(models):
+            for second in names[i + 1 :]:
                 wins = int(((outcomes[first] == 1) & (outcomes[second] == 0)).sum())
                 losses = int(((outcomes[first] == 0) & (outcomes[second] == 1)).sum())
                 paired[f"{first} vs {second}"] = {
@@ -931,31 +1075,37 @@ def summarise_attempts(attempts: list[dict[str, Any]]) -> dict[str, Any]:
             mine = member == group
             by_group[group] = {
                 "attempts": int(mine.sum()),
-                **{name: int(outcomes[name][mine].sum()) for name in NAMES},
+                **{name: int(outcomes[name][mine].sum()) for name in names},
             }
         summary[domain] = {"rates": rates, "paired": paired, "by_group": by_group}
     return summary
 
 
-def quality_goals(simulated: dict[str, Any], jaccard: dict[str, Any]) -> dict[str, bool]:
-    """The issue's goals, fixed before the first full run: in the judge's domain hybrid
+def quality_goals(simulated: dict[str, Any], jaccard: dict[str, Any]) -> dict[str, bool | None]:
+    """Issue 18's goals, fixed before the first full run: in the judge's domain hybrid
     above ε-only and above sim-success-only (more wins than losses, sign test p < 0.05),
     every trained policy at least 10 points above the centroid floor; the hybrid network's
-    Jaccard against its own labels at least the paper's 74.2 %."""
+    Jaccard against its own labels at least the paper's 74.2 %. A goal about a policy no
+    network was trained on is None (not tested)."""
     judge = simulated["judge"]
 
-    def beats(other: str) -> bool:
-        pair = judge["paired"][f"hybrid vs {other}"]
+    def beats(other: str) -> bool | None:
+        pair = judge["paired"].get(f"hybrid vs {other}")
+        if pair is None:
+            return None
         return pair["wins"] > pair["losses"] and pair["sign_test_p"] < 0.05
 
     floor = judge["rates"]["centroid"]["rate"]
+    models = [n for n in judge["rates"] if n not in FLOORS]
     return {
         "hybrid_above_epsilon": beats("epsilon"),
         "hybrid_above_sim_success": beats("sim_success"),
         "trained_10_points_above_centroid": all(
-            judge["rates"][p]["rate"] >= floor + 0.10 for p in POLICIES
+            judge["rates"][p]["rate"] >= floor + 0.10 for p in models
         ),
-        "hybrid_jaccard_at_least_paper": jaccard["hybrid"]["hybrid"] >= PAPER_JACCARD,
+        "hybrid_jaccard_at_least_paper": (
+            jaccard["hybrid"]["hybrid"] >= PAPER_JACCARD if "hybrid" in jaccard else None
+        ),
     }
 
 
@@ -970,10 +1120,20 @@ def format_table(report: dict[str, Any]) -> str:
     """The report as the plain-text tables ``gmd bench quality`` prints."""
     runs, job = report["runs"], report["job"]
     level = report["label_level"]
+    simulated = report["simulated"]
+    names = list(simulated["judge"]["rates"])
+    costs, overlap = report["jobs"], report["hybrid_against_job"]
     lines = [
         f"{job['train_objects']} training and {job['test_objects']} unseen test objects "
         f"({len(job['failed'])} failed), {len(runs)} run(s); {report['test_images']} test "
         f"images in all; robust epsilon threshold {report['epsilon_threshold']['threshold']:.4g}",
+        "",
+        f"hybrid (full protocol): {costs['full']['filled_in']} grasps filled in; hybrid_job "
+        f"(the factory's default, fill-in budget {report['params']['fill_in_budget']}): "
+        f"{costs['factory']['filled_in']} filled in, {costs['factory']['unlabelled']} "
+        f"unlabelled, {costs['factory']['trials']} trials, "
+        f"{costs['factory']['cpu_seconds']:.0f} CPU-s; positives: {overlap['both']} in both, "
+        f"{overlap['full_only']} full protocol only, {overlap['job_only']} hybrid_job only",
         "",
         f"labels against the judge ({len(level['sampled'])} grasps judged, "
         f"{level['attempts']} attempts; judge positives "
@@ -1006,9 +1166,8 @@ def format_table(report: dict[str, Any]) -> str:
         + "  "
         + "  ".join(f"{d + ' success (95 %)':>30}" for d in DOMAINS),
     ]
-    simulated = report["simulated"]
-    for name in NAMES:
-        if name in POLICIES:
+    for name in names:
+        if name not in FLOORS:
             share = f"{100 * report['training'][name]['positive_share']:9.1f}%"
             jaccard = "  ".join(f"{100 * report['jaccard'][name][p]:15.1f}%" for p in POLICIES)
         else:
@@ -1026,11 +1185,11 @@ def format_table(report: dict[str, Any]) -> str:
     for run in runs:
         for domain in DOMAINS:
             rates = ", ".join(
-                f"{name} {run['simulated'][domain]['rates'][name]['successes']}" for name in NAMES
+                f"{name} {run['simulated'][domain]['rates'][name]['successes']}" for name in names
             )
             lines.append(
                 f"seed {run['seed']} {domain}: successes of "
-                f"{run['simulated'][domain]['rates']['hybrid']['attempts']}: {rates}"
+                f"{run['simulated'][domain]['rates'][names[0]]['attempts']}: {rates}"
             )
     lines.append("")
     for domain in DOMAINS:
@@ -1041,7 +1200,12 @@ def format_table(report: dict[str, Any]) -> str:
             )
     lines.append("")
     for goal, met in report["goals"].items():
-        lines.append(f"goal {goal}: {'met' if met else 'not met'}")
+        verdict = {
+            True: "met",
+            False: "not met",
+            None: "not tested (no network trained on a policy it needs)",
+        }[met]
+        lines.append(f"goal {goal}: {verdict}")
     lines.append(
         f"paper: GR-ConvNet on its own data, Jaccard {100 * PAPER_JACCARD:.1f}%; "
         f"{report['seconds']['total']:.0f} s in all"
@@ -1057,13 +1221,15 @@ def plot_quality(report: dict[str, Any], path: str | Path) -> None:
     import matplotlib.pyplot as plt
 
     simulated = report["simulated"]
+    names = list(simulated["judge"]["rates"])
+    models = [n for n in names if n not in FLOORS]
     figure, (left, right) = plt.subplots(1, 2, figsize=(12, 4.4))
-    x = np.arange(len(NAMES))
+    x = np.arange(len(names))
     width = 0.38
     for k, domain in enumerate(DOMAINS):
-        rates = np.array([100 * simulated[domain]["rates"][n]["rate"] for n in NAMES])
+        rates = np.array([100 * simulated[domain]["rates"][n]["rate"] for n in names])
         # Clipped at 0: the interval's ends can round a hair past the rate at 0 % and 100 %.
-        bounds = np.array([simulated[domain]["rates"][n]["interval_95"] for n in NAMES]) * 100
+        bounds = np.array([simulated[domain]["rates"][n]["interval_95"] for n in names]) * 100
         errors = np.clip(np.array([rates - bounds[:, 0], bounds[:, 1] - rates]), 0, None)
         left.bar(
             x + (k - 0.5) * width,
@@ -1073,21 +1239,22 @@ def plot_quality(report: dict[str, Any], path: str | Path) -> None:
             capsize=3,
             label={"judge": "MuJoCo judge, noisy", "pybullet": "PyBullet, nominal"}[domain],
         )
-    left.set_xticks(x, [n.replace("_", "\n") for n in NAMES])
+    left.set_xticks(x, [n.replace("_", "\n") for n in names])
     left.set_ylabel("grasp success on unseen objects (%)")
     left.set_ylim(0, 110)
     left.legend(fontsize=8, loc="upper right")
     left.set_title(
-        f"top grasp, {simulated['judge']['rates']['hybrid']['attempts']} attempts per model "
+        f"top grasp, {simulated['judge']['rates'][names[0]]['attempts']} attempts per model "
         f"and domain, {len(report['runs'])} run(s)"
     )
-    width = 0.27
-    x = np.arange(len(POLICIES))
+    width = 0.8 / len(POLICIES)
+    x = np.arange(len(models))
     for k, labels in enumerate(POLICIES):
-        values = [100 * report["jaccard"][model][labels] for model in POLICIES]
-        right.bar(x + (k - 1) * width, values, width, label=f"against {labels} labels")
+        values = [100 * report["jaccard"][model][labels] for model in models]
+        offset = (k - (len(POLICIES) - 1) / 2) * width
+        right.bar(x + offset, values, width, label=f"against {labels} labels")
     right.axhline(100 * PAPER_JACCARD, color="k", lw=0.8, ls="--", label="paper, GR-ConvNet")
-    right.set_xticks(x, [f"trained on\n{p}" for p in POLICIES])
+    right.set_xticks(x, [f"trained on\n{p}" for p in models])
     right.set_ylabel("Jaccard accuracy on unseen objects (%)")
     # Headroom above 100 % keeps the legend off the bars.
     right.set_ylim(0, 125)

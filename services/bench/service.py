@@ -44,8 +44,10 @@ def bench_service(
     1. Throughput: the same job, the first ``n_objects`` of pybullet_data's random_urdfs at
        the paper's density by default, with 1 and then 2 local workers (``gmd run`` in a
        fresh process each, the preparation cache warmed first so both see the same).
-    2. Overhead: the share of worker time not spent inside objects (Ray, the shard task's
-       writing, the driver's commits), from the 2-worker run.
+    2. Overhead: the share of worker time not spent inside objects, from the 2-worker run,
+       split into Ray's start (every worker waits for it), the shard tasks' writing, and
+       the time between tasks (a worker's first import of the pipeline, scheduling, the
+       idle tail after a worker's last shard).
     3. API latency: ``gmd serve`` on localhost answering ``GET /v1/jobs/{id}`` at 100
        requests per second for ``seconds`` while a coordinator runs a job.
     """
@@ -85,12 +87,21 @@ def bench_service(
         wall = time.perf_counter() - started
         summary = json.loads(done.stdout[done.stdout.index("{") :])
         object_seconds = sum(open_dataset(str(out)).objects().column("seconds").to_pylist())
+        worker_seconds = workers * summary["seconds"]
+        ray_start = workers * summary["ray_start_seconds"]  # every worker waits for Ray
+        shard_writing = summary["task_seconds"] - object_seconds
         runs[workers] = {
             "wall_seconds": wall,
             "job_seconds": summary["seconds"],
             "objects_per_minute": n_objects / summary["seconds"] * 60,
             "object_seconds": object_seconds,
-            "overhead_share": 1 - object_seconds / (workers * summary["seconds"]),
+            "overhead_share": 1 - object_seconds / worker_seconds,
+            # Where the worker time outside objects went, as shares of all worker time.
+            "outside_objects": {
+                "ray_start": ray_start / worker_seconds,
+                "shard_writing": shard_writing / worker_seconds,
+                "between_tasks": 1 - (ray_start + summary["task_seconds"]) / worker_seconds,
+            },
         }
 
     speedup = runs[2]["objects_per_minute"] / runs[1]["objects_per_minute"]

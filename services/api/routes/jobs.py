@@ -27,7 +27,8 @@ router = APIRouter(prefix="/jobs", tags=["jobs"])
 
 
 def job_public(store: JobStore, job) -> JobPublic:
-    """A stored job as clients see it, with its failed objects."""
+    """A stored job as clients see it, with its failed objects (a query: call it from a
+    worker thread, never on the event loop)."""
     return JobPublic.of(job, store.failed_objects(job.id))
 
 
@@ -116,16 +117,18 @@ async def list_jobs(
     offset: Annotated[int, Query(ge=0, le=2**31)] = 0,
 ) -> JobsPublic:
     """Jobs, newest first."""
-    rows = await asyncio.to_thread(store.jobs, limit, offset)
-    data = [job_public(store, job) for job in rows]
+
+    def listed() -> list[JobPublic]:
+        return [job_public(store, job) for job in store.jobs(limit, offset)]
+
+    data = await asyncio.to_thread(listed)
     return JobsPublic(data=data, count=len(data))
 
 
 @router.get("/{job_id}", response_model=JobPublic, responses={404: {"model": Message}})
 async def read_job(job_id: str, store: StoreDep) -> JobPublic:
     """A job's state and progress: objects done/failed/total, grasps, rate, ETA, errors."""
-    job = await asyncio.to_thread(job_or_404, store, job_id)
-    return job_public(store, job)
+    return await asyncio.to_thread(lambda: job_public(store, job_or_404(store, job_id)))
 
 
 @router.post(
@@ -139,7 +142,7 @@ async def cancel_job(job_id: str, store: StoreDep) -> JobPublic:
     job = await asyncio.to_thread(store.request_cancel, job_id)
     if job is None:
         raise HTTPException(404, f"no job {job_id}")
-    return job_public(store, job)
+    return await asyncio.to_thread(job_public, store, job)
 
 
 async def _events_start(
