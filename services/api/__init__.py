@@ -80,8 +80,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
         generate_unique_id_function=operation_id,
     )
-    if settings is not None:
-        app.dependency_overrides[get_settings] = lambda: settings
+    app.state.settings = active
     # The last added runs first: a client over its rate is refused before anything else,
     # then bodies over the limit and unauthenticated writes before the app reads a byte.
     app.add_middleware(RequestGuard, settings=active)

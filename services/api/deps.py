@@ -1,7 +1,9 @@
 """The API's dependencies: settings, the job store, the bearer token and path hygiene.
 
 Routes take them as annotated parameters (``SettingsDep``, ``StoreDep``) or list them in
-``dependencies=[Depends(require_token)]``; tests override ``get_settings`` on the app.
+``dependencies=[Depends(require_token)]``. Every one is ``async``: none blocks, and FastAPI
+runs a plain ``def`` dependency in its thread pool, a round trip per dependency and request
+that cost more than the request itself (BENCHMARKS.md, API latency).
 """
 
 from __future__ import annotations
@@ -12,15 +14,21 @@ from typing import Annotated
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from gmd.services.settings import Settings, get_settings
+from gmd.services.settings import Settings
 from gmd.services.store import JobStore
 
 bearer = HTTPBearer(auto_error=False)
 
-SettingsDep = Annotated[Settings, Depends(get_settings)]
+
+async def app_settings(request: Request) -> Settings:
+    """The settings the app was created with (``create_app``)."""
+    return request.app.state.settings
 
 
-def job_store(request: Request) -> JobStore:
+SettingsDep = Annotated[Settings, Depends(app_settings)]
+
+
+async def job_store(request: Request) -> JobStore:
     """The store the app opened in its lifespan."""
     return request.app.state.store
 
@@ -28,7 +36,7 @@ def job_store(request: Request) -> JobStore:
 StoreDep = Annotated[JobStore, Depends(job_store)]
 
 
-def require_token(
+async def require_token(
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
     settings: SettingsDep,
 ) -> None:
@@ -46,7 +54,7 @@ def require_token(
         )
 
 
-def reject_nul(request: Request) -> None:
+async def reject_nul(request: Request) -> None:
     """Path and query values become file names and database keys: no NUL characters."""
     values = [*request.path_params.values(), *request.query_params.values()]
     if any("\x00" in str(value) for value in values):
