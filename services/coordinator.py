@@ -197,7 +197,7 @@ def run_job(
         if store is not None:
             store.commit_shard(job_id, shard_id, summary["counts"], summary["objects"])
         progress.add(summary["counts"])
-        progress.task_seconds += summary.get("seconds", 0.0)
+        progress.task_seconds += summary["seconds"]
         progress.errors.extend(o for o in summary["objects"] if o["status"] == "failed")
         if on_progress:
             on_progress(progress)

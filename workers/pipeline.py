@@ -385,8 +385,8 @@ def label_grasps(
     ones a plain job gives. The fill-in covers at most ``params.fill_in_budget`` coarse
     positives (exhaustive runs: all), chosen by ``fill_in_choice`` with a generator of the
     object's own (so the choice does not depend on sharding or on other draws). The
-    provisional rule, in an exhaustive run, labels by what
-    was computed and asks for nothing more.
+    provisional rule, in an exhaustive run, labels by what was computed and asks for
+    nothing more.
     """
     decider = evaluator_for(params.evaluator, evaluators)
     if isinstance(decider, ProvisionalRule):
