@@ -120,16 +120,22 @@ def new_temp_shard(root: str | os.PathLike, shard_id: str) -> Path:
     return path
 
 
-# Images per chunk of the small per-image arrays (intrinsics, extrinsics, indices).
+# Images per chunk of the small per-image arrays, and each array's shape past the image axis.
 SMALL_CHUNK = 256
+SMALL_ARRAYS = {
+    "intrinsics": ((3, 3), np.float64),
+    "extrinsics": ((4, 4), np.float64),
+    "object_index": ((), np.int32),
+    "image_id": ((), np.int32),
+}
 
 
 class ShardWriter:
     """The files of one shard, written into ``shard_dir`` object by object.
 
-    Images are written as each object's come (``add_images``), so a shard never holds more
-    than one object's depth images in memory; ``finish`` writes the two tables and makes
-    every file durable (fsync) before the shard is committed.
+    Depth images are written as each object's come (``add_images``), so a shard never holds
+    more than one object's in memory; ``finish`` writes the small per-image arrays and the
+    two tables and makes every file durable (fsync) before the shard is committed.
 
     Parameters
     ----------
@@ -143,22 +149,20 @@ class ShardWriter:
 
         self.path = Path(shard_dir)
         self.images = 0
-        group = zarr.open_group(self.path / "images.zarr", mode="w", zarr_format=3)
-        group.attrs.update({"schema_version": SCHEMA_VERSION, "depth_unit": "m"})
-        compressor = BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")
-        layout = {
-            "depth": ((0, height, width), (1, max(height, 1), max(width, 1)), np.float32),
-            "intrinsics": ((0, 3, 3), (SMALL_CHUNK, 3, 3), np.float64),
-            "extrinsics": ((0, 4, 4), (SMALL_CHUNK, 4, 4), np.float64),
-            "object_index": ((0,), (SMALL_CHUNK,), np.int32),
-            "image_id": ((0,), (SMALL_CHUNK,), np.int32),
-        }
-        self._arrays = {
-            name: group.create_array(
-                name, shape=shape, chunks=chunks, dtype=dtype, compressors=compressor
-            )
-            for name, (shape, chunks, dtype) in layout.items()
-        }
+        self._group = zarr.open_group(self.path / "images.zarr", mode="w", zarr_format=3)
+        self._group.attrs.update({"schema_version": SCHEMA_VERSION, "depth_unit": "m"})
+        self._compressor = BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")
+        # The small per-image arrays (a few hundred bytes an image) wait in memory for
+        # ``finish``: a zarr append rewrites the array's metadata and its partial chunk,
+        # and four such appends took 40 % of an object's writing (5 views of 600 px).
+        self._depth = self._group.create_array(
+            "depth",
+            shape=(0, height, width),
+            chunks=(1, max(height, 1), max(width, 1)),
+            dtype=np.float32,
+            compressors=self._compressor,
+        )
+        self._small: dict[str, list[np.ndarray]] = {name: [] for name in SMALL_ARRAYS}
 
     def add_images(
         self,
@@ -177,16 +181,16 @@ class ShardWriter:
         object_index : (k,) int32, row of objects.parquet each image shows
         """
         first, k = self.images, len(depth)
-        values = {
-            "depth": np.asarray(depth, np.float32),
+        self._depth.resize((first + k, *self._depth.shape[1:]))
+        self._depth[first : first + k] = np.asarray(depth, np.float32)
+        small = {
             "intrinsics": np.asarray(intrinsics, np.float64).reshape(k, 3, 3),
             "extrinsics": np.asarray(extrinsics, np.float64).reshape(k, 4, 4),
             "object_index": np.asarray(object_index, np.int32).reshape(k),
             "image_id": np.arange(first, first + k, dtype=np.int32),
         }
-        for name, array in self._arrays.items():
-            array.resize((first + k, *array.shape[1:]))
-            array[first : first + k] = values[name]
+        for name, values in small.items():
+            self._small[name].append(values)
         self.images += k
         return first
 
@@ -204,6 +208,18 @@ class ShardWriter:
                     f"a shard's {schema.metadata[b'table'].decode()} table must be in "
                     "its schema: build it with gmd.schema.tables"
                 )
+        for name, (shape, dtype) in SMALL_ARRAYS.items():
+            parts = self._small[name]
+            values = np.concatenate(parts) if parts else np.zeros((0, *shape), dtype)
+            array = self._group.create_array(
+                name,
+                shape=values.shape,
+                chunks=(SMALL_CHUNK, *shape),
+                dtype=dtype,
+                compressors=self._compressor,
+            )
+            if len(values):
+                array[:] = values
         write_parquet(grasps, self.path / "grasps.parquet")
         write_parquet(objects, self.path / "objects.parquet")
         fsync_tree(self.path)

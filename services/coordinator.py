@@ -24,8 +24,11 @@ from gmd.services.store import JobStore
 from gmd.workers.corpus import CorpusEntry, open_corpus
 from gmd.workers.pipeline import JobParams, evaluator_path, process_shard
 
-# Workers are recycled after this many shard tasks: PyBullet and GL contexts leak memory.
-TASKS_PER_WORKER = 20
+# Workers are recycled after about this many objects, a guard: PyBullet and GL contexts are
+# known to leak, though `gmd bench soak` measures 0.44 MB per 100 objects today. Counted in
+# objects, not tasks, so that small shards do not pay a new worker's start and import of the
+# pipeline (about 5 s) every few objects; the default shard of 4 gives 100 tasks a worker.
+OBJECTS_PER_WORKER = 400
 # Ray retries a task whose worker died this many times.
 LOST_WORKER_RETRIES = 3
 # Our own retries of a shard whose task raised (objects fail alone; this is for the rest,
@@ -65,6 +68,20 @@ class JobProgress:
     def elapsed(self) -> float:
         return time.monotonic() - self.started
 
+    def timings(self) -> dict[str, float]:
+        """Seconds so far: the job's run, joining or starting Ray, the shard tasks summed."""
+        return {
+            "seconds": round(self.elapsed, 2),
+            "ray_seconds": round(self.ray_seconds, 2),
+            "task_seconds": round(self.task_seconds, 2),
+        }
+
+
+def tasks_per_worker(shard_size: int) -> int:
+    """Shard tasks a Ray worker runs before it is replaced (``max_calls``): about
+    ``OBJECTS_PER_WORKER`` objects, and at least one task."""
+    return max(1, OBJECTS_PER_WORKER // shard_size)
+
 
 def task_timeout(params: JobParams) -> float:
     """Seconds a shard task may take from its submission: each of its objects' limit, twice
@@ -85,15 +102,24 @@ def shard_plan(entries: list[CorpusEntry], shard_size: int) -> list[tuple[str, l
 def describe_evaluator(name: str, registry: Path | None = None) -> dict[str, Any]:
     """Name, id and content hash of the evaluator a job labels with, verified by loading it
     (no path: the record goes into datasets that others read)."""
+    return job_evaluator(name, registry)[0]
+
+
+def job_evaluator(
+    name: str, registry: Path | None = None
+) -> tuple[dict[str, Any], Evaluator | None]:
+    """The evaluator a job labels with: its record (``describe_evaluator``) and the
+    evaluator itself, loaded and verified (None for the provisional rule)."""
     if name == PROVISIONAL:
-        return {"id": PROVISIONAL}
+        return {"id": PROVISIONAL}, None
     # Loaded afresh, not from the process's cache: the files may have changed since.
     evaluator = Evaluator.load(evaluator_path(name, registry))
-    return {
+    record = {
         "name": name if registry is not None else Path(name).name,
         "id": evaluator.evaluator_id_,
         "content_hash": evaluator.content_hash_,
     }
+    return record, evaluator
 
 
 def run_job(
@@ -121,7 +147,7 @@ def run_job(
     import ray
 
     out = Path(out).resolve()
-    evaluator = describe_evaluator(params.evaluator, evaluators)
+    evaluator, loaded_evaluator = job_evaluator(params.evaluator, evaluators)
     job = {
         "params": params.to_dict(),
         "objects": [e.object_id for e in entries],
@@ -151,17 +177,21 @@ def run_job(
     init_ray(workers, address)
     progress.ray_seconds = time.monotonic() - ray_started
     shard_task = ray.remote(
-        num_cpus=1, max_calls=TASKS_PER_WORKER, max_retries=LOST_WORKER_RETRIES
+        num_cpus=1,
+        max_calls=tasks_per_worker(params.shard_size),
+        max_retries=LOST_WORKER_RETRIES,
     )(process_shard)
     params_ref = ray.put(params)
-
-    registry = str(evaluators) if evaluators is not None else None
+    # Workers label with the evaluator loaded and verified here, the one the dataset records,
+    # handed over by Ray: loading it in each worker instead costs about 8 s a process, most of
+    # it skops' import (which walks every scikit-learn module and so imports PyTorch).
+    evaluator_ref = ray.put(loaded_evaluator)
 
     def submit(attempt: tuple[str, list[CorpusEntry], int]):
         shard_id, members, _ = attempt
         if store is not None:
             store.start_shard(job_id, shard_id)
-        return shard_task.remote(shard_id, members, params_ref, str(out), cache_dir, registry)
+        return shard_task.remote(shard_id, members, params_ref, str(out), cache_dir, evaluator_ref)
 
     tasks = BoundedTasks(submit, default_in_flight(), timeout=task_timeout(params))
     for shard_id, members in plan:
@@ -330,10 +360,13 @@ def _run_stored(store: JobStore, job, workers, address, cache_dir, data_root, le
         return
     if progress.lost_lease:
         return  # another coordinator took the job over and finishes it
+    timings = progress.timings()
     if progress.cancelled:
-        store.finish_job(job.id, "cancelled")
+        store.finish_job(job.id, "cancelled", timings=timings)
     elif progress.shards_failed:
         failed = ", ".join(s["shard_id"] for s in progress.shards_failed)
-        store.finish_job(job.id, "failed", f"shards failed after retries: {failed}")
+        store.finish_job(
+            job.id, "failed", f"shards failed after retries: {failed}", timings=timings
+        )
     else:
-        store.finish_job(job.id, "succeeded")
+        store.finish_job(job.id, "succeeded", timings=timings)

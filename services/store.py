@@ -284,14 +284,25 @@ class JobStore:
                 job.cancel_requested = True
         return self.job(job_id)
 
-    def finish_job(self, job_id: str, state: str, error: str | None = None) -> None:
+    def finish_job(
+        self,
+        job_id: str,
+        state: str,
+        error: str | None = None,
+        timings: dict[str, float] | None = None,
+    ) -> None:
+        """End a job as one of ``FINISHED``; ``timings`` (the coordinator's seconds: the
+        job's run, joining Ray, the shard tasks summed) go into its final state event."""
         if state not in FINISHED:
             raise ValueError(f"a job finishes as one of {FINISHED}, not {state!r}")
         with self.session() as s, s.begin():
             job = s.get(Job, job_id)
             job.state, job.finished, job.error = state, _now(), error
             job.lease_expires = None
-            _event(s, job_id, "state", {"state": state, "error": error})
+            data: dict[str, Any] = {"state": state, "error": error}
+            if timings is not None:
+                data["timings"] = timings
+            _event(s, job_id, "state", data)
 
     # -- shards and objects -----------------------------------------------------------------
 

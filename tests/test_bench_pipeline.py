@@ -84,20 +84,31 @@ def test_the_command_prints_and_writes_the_report(tmp_path, capsys):
     assert "--cores takes comma-separated integers" in capsys.readouterr().err
 
 
-def test_the_service_benchmark_runs_both_worker_counts_and_judges_its_goals():
+def test_the_service_benchmark_runs_both_modes_and_worker_counts_and_judges_its_goals():
     from gmd.services.bench.service import bench_service
 
     report = bench_service(n_objects=2, grid_step=0.03, n_angles=4, seconds=1.0)
-    one, two = report["throughput"]["1"], report["throughput"]["2"]
-    assert 0 < one["object_seconds"] and 0 < two["object_seconds"]
-    assert -0.01 < two["overhead_share"] < 1
-    for run in (one, two):
-        # The parts of the time outside objects add up to it, and Ray's start is in it.
-        parts = run["outside_objects"]
-        assert sum(parts.values()) == pytest.approx(run["overhead_share"])
-        assert parts["ray_start"] > 0 and parts["shard_writing"] > 0
-    assert report["speedup_2_over_1"] == pytest.approx(
-        two["objects_per_minute"] / one["objects_per_minute"]
-    )
+    throughput = report["throughput"]
+    assert set(throughput) == {"service_first_job", "service_next_job", "one_shot"}
+    for name, runs in throughput.items():
+        for run in runs.values():
+            assert run["object_seconds"] > 0 and -0.01 < run["overhead_share"] < 1
+            # The parts of the time outside objects add up to it.
+            parts = run["outside_objects"]
+            assert sum(parts.values()) == pytest.approx(run["overhead_share"])
+            assert parts["shard_writing"] > 0
+        assert report["speedup_2_over_1"][name] == pytest.approx(
+            runs["2"]["objects_per_minute"] / runs["1"]["objects_per_minute"]
+        )
+    for workers in ("1", "2"):
+        one_shot = throughput["one_shot"][workers]["outside_objects"]
+        first = throughput["service_first_job"][workers]["outside_objects"]
+        after = throughput["service_next_job"][workers]["outside_objects"]
+        # gmd run starts a Ray of its own; the coordinator joins the running cluster for its
+        # first job and is still joined for the next. Only the service's record of a job
+        # (claimed, evaluator checked, dataset created) is counted before the job's clock.
+        assert one_shot["ray_start"] > first["ray_start"] > 0 and after["ray_start"] == 0
+        assert one_shot["job_setup"] == 0 and first["job_setup"] > 0 and after["job_setup"] > 0
     assert report["goals"]["met"] is False  # two objects: too few to claim anything
+    assert set(report["goals"]["met_by"]) == set(throughput)
     assert report["api_latency"]["requests"] == 100

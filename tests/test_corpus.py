@@ -21,6 +21,31 @@ def test_directory_corpus_lists_meshes_and_urdfs_but_not_urdf_parts(tmp_path):
     assert [e.object_id for e in entries] == ["a.stl", "sub/thing.urdf"]
 
 
+def test_a_urdf_is_read_again_when_it_changes_and_parts_are_found_through_links(tmp_path):
+    corpus = tmp_path / "corpus"
+    (corpus / "thing").mkdir(parents=True)
+    for name in ("one.obj", "two.obj"):
+        box_on_table().export(corpus / "thing" / name)
+    urdf = corpus / "thing" / "thing.urdf"
+
+    def refer_to(mesh: str) -> None:
+        urdf.write_text(
+            f'<robot name="t"><link name="l"><visual><geometry><mesh filename="{mesh}"/>'
+            "</geometry></visual></link></robot>"
+        )
+
+    refer_to("one.obj")
+    assert [e.object_id for e in discover_corpus(corpus)] == ["thing/thing.urdf", "thing/two.obj"]
+    refer_to("two.obj")  # the same path, a new version: the parsed URDF is not reused
+    assert [e.object_id for e in discover_corpus(corpus)] == ["thing/one.obj", "thing/thing.urdf"]
+    # A part named through a linked folder, and a linked part, still belong to the URDF.
+    (corpus / "meshes").symlink_to(corpus / "thing")
+    (corpus / "thing" / "alias.obj").symlink_to(corpus / "thing" / "one.obj")
+    refer_to("../meshes/alias.obj")
+    ids = [e.object_id for e in discover_corpus(corpus)]
+    assert ids == ["thing/thing.urdf", "thing/two.obj"]
+
+
 def test_manifest_corpus_in_text_and_json(tmp_path):
     box_on_table().export(tmp_path / "a.stl")
     box_on_table().export(tmp_path / "b.obj")

@@ -256,3 +256,27 @@ def test_the_jobs_labelling_runs_fewer_trials_than_the_full_protocol_and_says_ho
     assert 0.0 <= report["label_agreement_coarse_positives"] <= 1.0
     assert row["noisy_trials_per_coarse_positive"] <= 5
     assert row["coarse_recall"] is None or 0.0 <= row["coarse_recall"] <= 1.0
+
+
+def test_a_shard_labels_with_the_evaluator_its_driver_handed_over(tmp_path):
+    """The coordinator loads and verifies the job's evaluator once and Ray hands it to every
+    shard task: the task labels with that very object and loads none by name."""
+    from gmd.evaluator.model import Evaluator
+    from gmd.schema.writer import create_dataset
+    from gmd.workers.corpus import demo_corpus
+    from gmd.workers.pipeline import JobParams, evaluator_for, process_shard
+
+    params = JobParams.from_options(
+        grid_step=0.02, angles=6, views=1, image_size=64, fill_in_budget=0
+    )
+    create_dataset(tmp_path, job={}, gripper=params.gripper.to_dict(), evaluator={"id": "x"})
+    entries = [demo_corpus()[0]]
+    by_name = process_shard("shard-00000", entries, params, str(tmp_path))
+    assert by_name["counts"]["positives"] > 0  # the shipped evaluator finds grasps here
+
+    refusing = Evaluator.load(default_evaluator_path())
+    refusing.fine_.xgb_threshold_ = refusing.fine_.svm_threshold_ = 2.0  # accepts nothing
+    evaluator_for.cache_clear()
+    handed = process_shard("shard-00001", entries, params, str(tmp_path), evaluator=refusing)
+    assert handed["counts"]["positives"] == 0
+    assert evaluator_for.cache_info().currsize == 0

@@ -101,3 +101,11 @@ def test_joining_a_cluster_is_retried_after_a_connection_failure_and_other_error
     with pytest.raises(ValueError):  # not a connection problem: no second try
         with_retries(flaky(9, ValueError("bad address")), attempts=3, backoff=0.001)
     assert len(tries) == 1
+
+
+def test_workers_are_recycled_after_a_number_of_objects_not_of_tasks():
+    from gmd.services.coordinator import OBJECTS_PER_WORKER, tasks_per_worker
+
+    assert tasks_per_worker(1) == OBJECTS_PER_WORKER
+    assert tasks_per_worker(4) == OBJECTS_PER_WORKER // 4
+    assert tasks_per_worker(OBJECTS_PER_WORKER * 2) == 1  # a huge shard: one task a worker

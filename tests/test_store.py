@@ -211,8 +211,15 @@ def test_the_coordinator_runs_queued_jobs_and_records_every_shard(ray_session, s
     assert job.grasps == dataset.grasps().num_rows
     failed = store.job(bad)
     assert failed.state == "failed" and "invalid job parameters: seed:" in failed.error
-    kinds = [e.kind for e in store.events(good)]
+    events = store.events(good)
+    kinds = [e.kind for e in events]
     assert kinds[0] == "queued" and kinds.count("shard") == 2 and kinds[-1] == "state"
+    # The final event says where the job's time went: Ray (started here, the session's),
+    # and the two shard tasks, within the job's own seconds.
+    timings = events[-1].data["timings"]
+    assert set(timings) == {"seconds", "ray_seconds", "task_seconds"}
+    assert 0 < timings["task_seconds"] <= 2 * timings["seconds"]
+    assert timings["ray_seconds"] <= timings["seconds"]
 
 
 def test_submit_and_coordinator_commands(ray_session, tmp_path, capsys):

@@ -7,7 +7,10 @@ so a fresh install runs without downloading anything.
 from __future__ import annotations
 
 import json
+import os
+from collections.abc import Callable
 from dataclasses import dataclass, replace
+from functools import cache, lru_cache
 from pathlib import Path
 
 from gmd.workers.meshes import CORPUS_SUFFIXES, MeshRejected, parse_urdf
@@ -53,16 +56,38 @@ class CorpusEntry:
         return self.path if self.source is None else self.source
 
 
-def _urdf_meshes(urdf: Path) -> set[Path]:
+def _real_path_finder() -> Callable[[str | Path], str]:
+    """``os.path.realpath``, the same answer, with each folder resolved once: otherwise a
+    corpus of thousands of files costs a system call per component of every path, at every
+    job's start (discovering random_urdfs' 1,000 objects: 1.1 s before, 0.5 s with this
+    and the parsed URDFs kept, `_mesh_filenames`)."""
+    real_folder = cache(os.path.realpath)
+
+    def real(path: str | Path) -> str:
+        folder, name = os.path.split(os.fspath(path))
+        found = os.path.join(real_folder(folder or "."), name)
+        return os.path.realpath(found) if os.path.islink(found) else found
+
+    return real
+
+
+def _urdf_meshes(urdf: Path, real: Callable[[str | Path], str]) -> set[str]:
+    """The real paths of the meshes a URDF refers to."""
+    stat = urdf.stat()
+    names = _mesh_filenames(str(urdf), stat.st_mtime_ns, stat.st_size)
+    return {real(urdf.parent / name) for name in names}
+
+
+@lru_cache(maxsize=100_000)
+def _mesh_filenames(urdf: str, mtime_ns: int, size: int) -> tuple[str, ...]:
+    """The local mesh file names in a URDF, parsed once per version of the file (a
+    long-running coordinator or API discovers the same corpus for every job)."""
     try:
-        root = parse_urdf(urdf)
+        root = parse_urdf(Path(urdf))
     except MeshRejected:
-        return set()  # the URDF fails as an object, with its reason, when it is loaded
-    found = set()
-    for mesh in root.iter("mesh"):
-        if mesh.get("filename") and "://" not in mesh.get("filename"):
-            found.add((urdf.parent / mesh.get("filename")).resolve())
-    return found
+        return ()  # the URDF fails as an object, with its reason, when it is loaded
+    names = (mesh.get("filename") for mesh in root.iter("mesh"))
+    return tuple(name for name in names if name and "://" not in name)
 
 
 def discover_corpus(path: str | Path, root: str | Path | None = None) -> list[CorpusEntry]:
@@ -86,11 +111,13 @@ def discover_corpus(path: str | Path, root: str | Path | None = None) -> list[Co
         files = sorted(
             p for p in path.rglob("*") if p.is_file() and p.suffix.lower() in CORPUS_SUFFIXES
         )
-        owned = set().union(*(_urdf_meshes(p) for p in files if p.suffix.lower() == ".urdf"))
+        real = _real_path_finder()
+        urdfs = (p for p in files if p.suffix.lower() == ".urdf")
+        owned = set().union(*(_urdf_meshes(p, real) for p in urdfs))
         entries = [
             CorpusEntry(p.relative_to(path).as_posix(), str(p))
             for p in files
-            if p.resolve() not in owned
+            if real(p) not in owned
         ]
     else:
         entries = _manifest_entries(path, None if root is None else Path(root).resolve())

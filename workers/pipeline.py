@@ -246,11 +246,13 @@ def process_object(
     params: JobParams,
     cache_dir: Path | None = None,
     evaluators: Path | None = None,
+    evaluator: Evaluator | None = None,
 ) -> ObjectResult:
     """Run the whole pipeline for one object; failures come back as a failed row.
 
-    ``evaluators`` is the registry the job's evaluator name is looked up in (see
-    ``evaluator_path``). The object fails, with its reason, after
+    ``evaluator`` is the job's evaluator, already loaded; without it the one
+    ``params.evaluator`` names is loaded here (once per process), looked up in the registry
+    ``evaluators`` (see ``evaluator_path``). The object fails, with its reason, after
     ``params.limits.object_seconds``.
     """
     started, cpu_started = time.perf_counter(), time.process_time()
@@ -262,7 +264,7 @@ def process_object(
     seconds: Counter[str] = Counter()
     try:
         with time_limit(params.limits.object_seconds):
-            result = _annotate(entry, params, cache_dir, evaluators, row, seconds)
+            result = _annotate(entry, params, cache_dir, evaluators, evaluator, row, seconds)
     except ObjectTimeout as error:
         discard_worlds()
         row.update(status="failed", error=str(error))
@@ -377,6 +379,7 @@ def label_grasps(
     store: MetricStore,
     params: JobParams,
     evaluators: Path | None = None,
+    evaluator: Evaluator | None = None,
 ) -> Decision:
     """Label every candidate of an object: the evaluator decides, lazily, over the store.
 
@@ -386,9 +389,10 @@ def label_grasps(
     positives (exhaustive runs: all), chosen by ``fill_in_choice`` with a generator of the
     object's own (so the choice does not depend on sharding or on other draws). The
     provisional rule, in an exhaustive run, labels by what was computed and asks for
-    nothing more.
+    nothing more. ``evaluator``, when given, is the loaded evaluator ``params.evaluator``
+    names (see ``process_object``).
     """
-    decider = evaluator_for(params.evaluator, evaluators)
+    decider = evaluator if evaluator is not None else evaluator_for(params.evaluator, evaluators)
     if isinstance(decider, ProvisionalRule):
         decider = ProvisionalRule(params.gripper.friction)
     if params.exhaustive:
@@ -427,6 +431,7 @@ def _annotate(
     params: JobParams,
     cache_dir: Path | None,
     evaluators: Path | None,
+    evaluator: Evaluator | None,
     row: dict[str, Any],
     seconds: Counter[str],
 ) -> ObjectResult:
@@ -442,7 +447,7 @@ def _annotate(
     world = world_for(params.gripper)
     world.trial_counts.clear()
     with timed(seconds, "evaluator"):
-        decided = label_grasps(store, params, evaluators)
+        decided = label_grasps(store, params, evaluators, evaluator)
     trials = Counter(world.trial_counts)
     # The evaluator's own time: what labelling took beyond the metric groups it asked for.
     seconds["evaluator"] -= sum(store.seconds.values()) - groups_before
@@ -549,10 +554,13 @@ def process_shard(
     params: JobParams,
     dataset_root: str,
     cache_dir: str | None = None,
-    evaluators: str | None = None,
+    evaluator: Evaluator | None = None,
 ) -> dict[str, Any]:
     """Annotate K objects and write them as one uncommitted shard, object by object (no more
     than one object's images are held in memory).
+
+    ``evaluator`` is the job's evaluator as its driver loaded and verified it (Ray hands it
+    over); without it the evaluator ``params.evaluator`` names is loaded here.
 
     Returns
     -------
@@ -561,10 +569,9 @@ def process_shard(
     """
     started = time.perf_counter()
     cache = Path(cache_dir) if cache_dir else None
-    registry = Path(evaluators) if evaluators else None
     shard = _ShardBuilder(shard_id, params, dataset_root)
     for entry in entries:
-        shard.add(process_object(entry, params, cache, registry))
+        shard.add(process_object(entry, params, cache, evaluator=evaluator))
     temp_dir, counts = shard.finish()
     return {
         "shard_id": shard_id,

@@ -151,6 +151,12 @@ def _service_parser(kinds) -> None:
     service.add_argument("--angles", type=int, default=20, help="grasp angles (paper: 20)")
     service.add_argument("--shard-size", type=int, default=1, help="objects per shard (1)")
     service.add_argument("--seconds", type=float, default=10.0, help="API load duration")
+    service.add_argument(
+        "--modes",
+        default="service,one-shot",
+        help="how jobs meet Ray: 'service' (a running cluster and coordinator, its first job "
+        "and the next), 'one-shot' (gmd run); comma-separated (service,one-shot)",
+    )
     service.set_defaults(handler=_service)
 
 
@@ -159,7 +165,10 @@ def _service(args) -> int:
 
     if args.objects < 2 or args.seconds <= 0:
         raise ValueError("--objects must be at least 2 and --seconds positive")
-    report = bench_service(args.objects, args.grid_step, args.angles, args.seconds, args.shard_size)
+    modes = tuple(mode.strip() for mode in args.modes.split(",") if mode.strip())
+    report = bench_service(
+        args.objects, args.grid_step, args.angles, args.seconds, args.shard_size, modes
+    )
     print(json.dumps(report, indent=2))
     return 0
 

@@ -1,5 +1,6 @@
-"""``gmd bench service``: the factory's own costs: throughput with one and two workers, the
-share of worker time outside objects, and API latency under load."""
+"""``gmd bench service``: the factory's own costs: throughput with one and two workers, as
+deployed (a running cluster and coordinator) and as ``gmd run``, the share of worker time
+outside objects, and API latency under load."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import asyncio
 import datetime
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -22,6 +24,7 @@ import pybullet_data
 from gmd.schema import open_dataset
 from gmd.services.bench import machine
 from gmd.services.coordinator import submit_job
+from gmd.services.raytasks import LOCAL_OBJECT_STORE_BYTES
 from gmd.services.store import JobStore, sqlite_url
 from gmd.workers.corpus import discover_corpus
 from gmd.workers.gripper import GripperSpec
@@ -30,6 +33,10 @@ from gmd.workers.pipeline import JobParams
 from gmd.workers.preparation import prepare_object
 
 SPEEDUP_GOAL, OVERHEAD_GOAL, GOAL_OBJECTS = 1.8, 0.05, 20
+# How a job meets Ray. "service": the deployed factory, a Ray cluster up before jobs come and
+# a long-running coordinator; its first job after it starts, and the next one (the steady
+# state, its workers warm). "one-shot": `gmd run`, which starts a Ray of its own per job.
+MODES = ("service", "one-shot")
 
 
 def bench_service(
@@ -38,22 +45,39 @@ def bench_service(
     n_angles: int = 20,
     seconds: float = 10.0,
     shard_size: int = 1,
+    modes: tuple[str, ...] = MODES,
 ) -> dict[str, Any]:
     """The factory's own costs, on this machine, in one run.
 
     1. Throughput: the same job, the first ``n_objects`` of pybullet_data's random_urdfs at
-       the paper's density by default, with 1 and then 2 local workers (``gmd run`` in a
-       fresh process each, the preparation cache warmed first so both see the same).
-    2. Overhead: the share of worker time not spent inside objects, from the 2-worker run,
-       split into Ray's start (every worker waits for it), the shard tasks' writing, and
-       the time between tasks (a worker's first import of the pipeline, scheduling, the
-       idle tail after a worker's last shard).
+       the paper's density by default, with 1 and then 2 workers, in each of ``modes``
+       (``MODES``), the preparation cache warmed first so every run sees the same. The
+       service: ``ray start --head`` with that many CPUs, two jobs queued with ``gmd
+       submit``, one ``gmd coordinator --once`` that joins the cluster and runs both. The
+       one-shot: ``gmd run`` in a fresh process.
+    2. Overhead: the share of worker time (workers x the job's wall time; for the service
+       from the store's start to its finish of the job) not spent inside objects, split
+       into the job's setup before its first task (the service's record of the job, its
+       evaluator checked, the dataset created), starting or joining Ray (every worker waits
+       for it), the shard tasks' writing, and the time between tasks (a worker's start and
+       import of the pipeline, scheduling, the idle tail after a worker's last shard).
     3. API latency: ``gmd serve`` on localhost answering ``GET /v1/jobs/{id}`` at 100
        requests per second for ``seconds`` while a coordinator runs a job.
+
+    The goals are judged on the service's next job; the first job and the one-shot runner
+    are judged beside it.
     """
+    unknown = set(modes) - set(MODES)
+    if unknown or not modes:
+        raise ValueError(f"modes are some of {MODES}, got {sorted(modes)}")
     work = Path(tempfile.mkdtemp(prefix="gmd-bench-service-"))
     cache = work / "cache"
-    env = {**os.environ, "GMD_CACHE_DIR": str(cache), "RAY_AUTH_MODE": "disabled"}
+    env = {
+        **{k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"},
+        "GMD_CACHE_DIR": str(cache),
+        "GMD_DATA_ROOT": str(work),
+        "RAY_AUTH_MODE": "disabled",
+    }
     corpus = Path(pybullet_data.getDataPath()) / "random_urdfs"
     for entry in discover_corpus(corpus)[:n_objects]:  # warm the cache: runs skip preparing
         prepare_object(load_mesh(entry.path), GripperSpec(), cache_dir=cache / "prepared")
@@ -73,57 +97,174 @@ def bench_service(
         "--shard-size",
         str(shard_size),
     ]
-    runs = {}
+    throughput: dict[str, dict[str, Any]] = {}
     for workers in (1, 2):
-        out = work / f"workers-{workers}"
-        started = time.perf_counter()
-        done = subprocess.run(
-            [*gmd, "run", *job, "--workers", str(workers), "--out", str(out), "--no-progress"],
-            env=env,
-            capture_output=True,
-            text=True,
-            check=True,
-        )
-        wall = time.perf_counter() - started
-        summary = json.loads(done.stdout[done.stdout.index("{") :])
-        object_seconds = sum(open_dataset(str(out)).objects().column("seconds").to_pylist())
-        worker_seconds = workers * summary["seconds"]
-        ray_start = workers * summary["ray_start_seconds"]  # every worker waits for Ray
-        shard_writing = summary["task_seconds"] - object_seconds
-        runs[workers] = {
-            "wall_seconds": wall,
-            "job_seconds": summary["seconds"],
-            "objects_per_minute": n_objects / summary["seconds"] * 60,
-            "object_seconds": object_seconds,
-            "overhead_share": 1 - object_seconds / worker_seconds,
-            # Where the worker time outside objects went, as shares of all worker time.
-            "outside_objects": {
-                "ray_start": ray_start / worker_seconds,
-                "shard_writing": shard_writing / worker_seconds,
-                "between_tasks": 1 - (ray_start + summary["task_seconds"]) / worker_seconds,
-            },
-        }
-
-    speedup = runs[2]["objects_per_minute"] / runs[1]["objects_per_minute"]
+        if "service" in modes:
+            first, after = _service_jobs(work / f"service-{workers}", env, gmd, job, workers)
+            throughput.setdefault("service_first_job", {})[str(workers)] = first
+            throughput.setdefault("service_next_job", {})[str(workers)] = after
+        if "one-shot" in modes:
+            throughput.setdefault("one_shot", {})[str(workers)] = _one_shot_job(
+                work / f"one-shot-{workers}", env, gmd, job, workers
+            )
+    speedup = {
+        name: runs["2"]["objects_per_minute"] / runs["1"]["objects_per_minute"]
+        for name, runs in throughput.items()
+    }
+    goals = {
+        name: speedup[name] >= SPEEDUP_GOAL
+        and runs["2"]["overhead_share"] < OVERHEAD_GOAL
+        and n_objects >= GOAL_OBJECTS
+        for name, runs in throughput.items()
+    }
     latency = _api_latency(work, env, gmd, seconds)
     return {
         "benchmark": "service",
         "date": datetime.date.today().isoformat(),
         "machine": machine(),
         "command": f"gmd bench service --objects {n_objects} --grid-step {grid_step} "
-        f"--angles {n_angles} --shard-size {shard_size}",
-        "throughput": {str(k): v for k, v in runs.items()},
+        f"--angles {n_angles} --shard-size {shard_size} --modes {','.join(modes)}",
+        "throughput": throughput,
         "speedup_2_over_1": speedup,
         "goals": {
             "speedup_at_least": SPEEDUP_GOAL,
             "overhead_below": OVERHEAD_GOAL,
             "objects_at_least": GOAL_OBJECTS,
-            "met": speedup >= SPEEDUP_GOAL
-            and runs[2]["overhead_share"] < OVERHEAD_GOAL
-            and n_objects >= GOAL_OBJECTS,
+            "met_by": goals,
+            "met": goals.get("service_next_job"),
         },
         "api_latency": latency,
     }
+
+
+def _costs(
+    workers: int,
+    n_objects: int,
+    span: float,
+    dataset: Path,
+    timings: dict[str, float],
+) -> dict[str, Any]:
+    """One job's throughput and where its worker time went, from its wall time ``span`` and
+    the coordinator's ``timings`` (``JobProgress.timings``)."""
+    object_seconds = sum(open_dataset(str(dataset)).objects().column("seconds").to_pylist())
+    worker_seconds = workers * span
+    setup = workers * (span - timings["seconds"])
+    ray = workers * timings["ray_seconds"]  # every worker waits for Ray
+    tasks = timings["task_seconds"]
+    return {
+        "job_seconds": span,
+        "objects_per_minute": n_objects / span * 60,
+        "object_seconds": object_seconds,
+        "overhead_share": 1 - object_seconds / worker_seconds,
+        # Where the worker time outside objects went, as shares of all worker time.
+        "outside_objects": {
+            "job_setup": setup / worker_seconds,
+            "ray_start": ray / worker_seconds,
+            "shard_writing": (tasks - object_seconds) / worker_seconds,
+            "between_tasks": 1 - (setup + ray + tasks) / worker_seconds,
+        },
+    }
+
+
+def _one_shot_job(
+    out: Path, env: dict[str, str], gmd: list[str], job: list[str], workers: int
+) -> dict[str, Any]:
+    done = subprocess.run(
+        [*gmd, "run", *job, "--workers", str(workers), "--out", str(out), "--no-progress"],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    summary = json.loads(done.stdout[done.stdout.index("{") :])
+    timings = {
+        "seconds": summary["seconds"],
+        "ray_seconds": summary["ray_start_seconds"],
+        "task_seconds": summary["task_seconds"],
+    }
+    # gmd run's clock starts after the job's setup: none is counted.
+    return _costs(workers, summary["objects"], summary["seconds"], out, timings)
+
+
+def _service_jobs(
+    work: Path, env: dict[str, str], gmd: list[str], job: list[str], workers: int
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Two identical jobs through a coordinator on a running ``workers``-CPU cluster: the
+    costs of the first (the coordinator joins Ray, its workers import the pipeline) and of
+    the next."""
+    work.mkdir(parents=True)
+    url = sqlite_url(work / "jobs.db")
+    datasets = [work / "first", work / "next"]
+    job_ids = []
+    for dataset in datasets:  # queued in order: the coordinator takes the oldest first
+        done = subprocess.run(
+            [*gmd, "submit", *job, "--out", str(dataset), "--db", url],
+            env=env,
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        job_ids.append(json.loads(done.stdout[done.stdout.index("{") :])["job_id"])
+    gcs = _free_port()
+    address = f"127.0.0.1:{gcs}"
+    # Ray's socket paths must stay short: a folder of our own under /tmp.
+    ray_temp = tempfile.mkdtemp(prefix="gmdray-", dir="/tmp")
+    head = subprocess.Popen(
+        [str(Path(sys.executable).parent / "ray"), "start", "--head", "--port", str(gcs)]
+        + ["--num-cpus", str(workers), "--object-store-memory", str(LOCAL_OBJECT_STORE_BYTES)]
+        + ["--include-dashboard=false", "--disable-usage-stats", "--temp-dir", ray_temp]
+        + ["--block"],  # stops what it started when it is terminated
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        _wait_for_cluster(address, env)
+        subprocess.run(
+            [*gmd, "coordinator", "--once", "--address", address, "--db", url],
+            env=env,
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+    finally:
+        head.terminate()
+        try:
+            head.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            head.kill()
+            head.wait()
+        shutil.rmtree(ray_temp, ignore_errors=True)
+    store = JobStore(url)
+    costs = []
+    for job_id, dataset in zip(job_ids, datasets, strict=True):
+        record = store.job(job_id)
+        if record.state != "succeeded":
+            raise RuntimeError(f"the benchmark's job {job_id} ended {record.state}: {record.error}")
+        final = [e for e in store.events(job_id) if e.kind == "state"][-1]
+        span = (record.finished - record.started).total_seconds()
+        costs.append(_costs(workers, record.objects_total, span, dataset, final.data["timings"]))
+    return costs[0], costs[1]
+
+
+def _wait_for_cluster(address: str, env: dict[str, str], seconds: float = 120.0) -> None:
+    """Until ``ray status`` answers for the cluster (as compose's health check asks)."""
+    ray = str(Path(sys.executable).parent / "ray")
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        status = subprocess.run(
+            [ray, "status", f"--address={address}"], env=env, capture_output=True, timeout=60
+        )
+        if status.returncode == 0:
+            return
+        time.sleep(1.0)
+    raise RuntimeError(f"the Ray cluster at {address} did not come up in {seconds:.0f} s")
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
 
 
 def _api_latency(work: Path, env: dict[str, str], gmd: list[str], seconds: float) -> dict[str, Any]:
@@ -131,10 +272,8 @@ def _api_latency(work: Path, env: dict[str, str], gmd: list[str], seconds: float
     store = JobStore(url)
     store.migrate()
     job_id = submit_job(store, "demo", str(work / "served"), JobParams(shard_size=1), limit=4)
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
-    env = {**env, "GMD_DATABASE_URL": url, "GMD_API__DEV_MODE": "1", "GMD_DATA_ROOT": str(work)}
+    port = _free_port()
+    env = {**env, "GMD_DATABASE_URL": url, "GMD_API__DEV_MODE": "1"}
     coordinator = subprocess.Popen(
         [*gmd, "coordinator", "--once", "--workers", "1"],
         env=env,
