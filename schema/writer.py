@@ -15,6 +15,7 @@ import os
 import shutil
 import uuid
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -149,20 +150,34 @@ class ShardWriter:
 
         self.path = Path(shard_dir)
         self.images = 0
-        self._group = zarr.open_group(self.path / "images.zarr", mode="w", zarr_format=3)
-        self._group.attrs.update({"schema_version": SCHEMA_VERSION, "depth_unit": "m"})
+        self._frame = (height, width)
+        # Created with its attributes in one write (what an earlier attempt left is replaced).
+        self._group = zarr.create_group(
+            self.path / "images.zarr",
+            zarr_format=3,
+            attributes={"schema_version": SCHEMA_VERSION, "depth_unit": "m"},
+            overwrite=True,
+        )
         self._compressor = BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")
-        # The small per-image arrays (a few hundred bytes an image) wait in memory for
-        # ``finish``: a zarr append rewrites the array's metadata and its partial chunk,
-        # and four such appends took 40 % of an object's writing (5 views of 600 px).
-        self._depth = self._group.create_array(
-            "depth",
-            shape=(0, height, width),
-            chunks=(1, max(height, 1), max(width, 1)),
-            dtype=np.float32,
+        # The depth array is created with the first object's images (its shape known, no
+        # resize) and grows with each later object's. The small per-image arrays (a few
+        # hundred bytes an image) wait in memory for ``finish``: a zarr append rewrites the
+        # array's metadata and its partial chunk, and four such appends took 40 % of an
+        # object's writing (5 views of 600 px).
+        self._depth = None
+        self._small: dict[str, list[np.ndarray]] = {name: [] for name in SMALL_ARRAYS}
+
+    def _create_array(self, name: str, values: np.ndarray, chunk_rows: int):
+        array = self._group.create_array(
+            name,
+            shape=values.shape,
+            chunks=(chunk_rows, *(max(side, 1) for side in values.shape[1:])),
+            dtype=values.dtype,
             compressors=self._compressor,
         )
-        self._small: dict[str, list[np.ndarray]] = {name: [] for name in SMALL_ARRAYS}
+        if len(values):
+            array[:] = values
+        return array
 
     def add_images(
         self,
@@ -181,8 +196,12 @@ class ShardWriter:
         object_index : (k,) int32, row of objects.parquet each image shows
         """
         first, k = self.images, len(depth)
-        self._depth.resize((first + k, *self._depth.shape[1:]))
-        self._depth[first : first + k] = np.asarray(depth, np.float32)
+        depth = np.asarray(depth, np.float32)
+        if self._depth is None:
+            self._depth = self._create_array("depth", depth, 1)
+        else:
+            self._depth.resize((first + k, *self._depth.shape[1:]))
+            self._depth[first : first + k] = depth
         small = {
             "intrinsics": np.asarray(intrinsics, np.float64).reshape(k, 3, 3),
             "extrinsics": np.asarray(extrinsics, np.float64).reshape(k, 4, 4),
@@ -208,18 +227,19 @@ class ShardWriter:
                     f"a shard's {schema.metadata[b'table'].decode()} table must be in "
                     "its schema: build it with gmd.schema.tables"
                 )
-        for name, (shape, dtype) in SMALL_ARRAYS.items():
-            parts = self._small[name]
-            values = np.concatenate(parts) if parts else np.zeros((0, *shape), dtype)
-            array = self._group.create_array(
-                name,
-                shape=values.shape,
-                chunks=(SMALL_CHUNK, *shape),
-                dtype=dtype,
-                compressors=self._compressor,
-            )
-            if len(values):
-                array[:] = values
+        # (name, values, images per chunk) of every array not written yet.
+        arrays = [
+            (name, np.concatenate(parts) if parts else np.zeros((0, *shape), dtype), SMALL_CHUNK)
+            for name, (shape, dtype) in SMALL_ARRAYS.items()
+            for parts in [self._small[name]]
+        ]
+        if self._depth is None:  # no image at all: every object of the shard failed
+            arrays.append(("depth", np.zeros((0, *self._frame), np.float32), 1))
+        # Created side by side: each array costs a few file operations of zarr's (metadata,
+        # chunk), which overlap across arrays; one after another they were a third of a
+        # one-object shard's writing.
+        with ThreadPoolExecutor(len(arrays)) as pool:
+            list(pool.map(lambda array: self._create_array(*array), arrays))
         write_parquet(grasps, self.path / "grasps.parquet")
         write_parquet(objects, self.path / "objects.parquet")
         fsync_tree(self.path)

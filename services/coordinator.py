@@ -19,7 +19,13 @@ from typing import Any
 from gmd.evaluator.decision import PROVISIONAL
 from gmd.evaluator.model import Evaluator
 from gmd.schema.writer import commit_shard, create_dataset, read_manifest, remove_stale_temps
-from gmd.services.raytasks import BoundedTasks, TaskTimedOut, default_in_flight, init_ray
+from gmd.services.raytasks import (
+    BoundedTasks,
+    TaskTimedOut,
+    default_in_flight,
+    fetch_once,
+    init_ray,
+)
 from gmd.services.store import JobStore
 from gmd.workers.corpus import CorpusEntry, open_corpus
 from gmd.workers.pipeline import JobParams, evaluator_path, process_shard
@@ -81,6 +87,19 @@ def tasks_per_worker(shard_size: int) -> int:
     """Shard tasks a Ray worker runs before it is replaced (``max_calls``): about
     ``OBJECTS_PER_WORKER`` objects, and at least one task."""
     return max(1, OBJECTS_PER_WORKER // shard_size)
+
+
+def _shard_task(
+    shard_id: str,
+    members: list[CorpusEntry],
+    params: JobParams,
+    out: str,
+    cache_dir: str | None,
+    evaluator_box: tuple[Any],
+) -> dict[str, Any]:
+    """``process_shard`` as a Ray task, with the job's evaluator behind a boxed ref."""
+    evaluator = fetch_once(evaluator_box[0])
+    return process_shard(shard_id, members, params, out, cache_dir, evaluator=evaluator)
 
 
 def task_timeout(params: JobParams) -> float:
@@ -177,21 +196,23 @@ def run_job(
     init_ray(workers, address)
     progress.ray_seconds = time.monotonic() - ray_started
     shard_task = ray.remote(
+        name="process_shard",  # the task's and its worker process's name (ray::process_shard)
         num_cpus=1,
         max_calls=tasks_per_worker(params.shard_size),
         max_retries=LOST_WORKER_RETRIES,
-    )(process_shard)
+    )(_shard_task)
     params_ref = ray.put(params)
     # Workers label with the evaluator loaded and verified here, the one the dataset records,
     # handed over by Ray: loading it in each worker instead costs about 8 s a process, most of
-    # it skops' import (which walks every scikit-learn module and so imports PyTorch).
-    evaluator_ref = ray.put(loaded_evaluator)
+    # it skops' import (which walks every scikit-learn module and so imports PyTorch). Boxed,
+    # so each worker fetches it once (``fetch_once``), not for every task.
+    evaluator_box = (ray.put(loaded_evaluator),)
 
     def submit(attempt: tuple[str, list[CorpusEntry], int]):
         shard_id, members, _ = attempt
         if store is not None:
             store.start_shard(job_id, shard_id)
-        return shard_task.remote(shard_id, members, params_ref, str(out), cache_dir, evaluator_ref)
+        return shard_task.remote(shard_id, members, params_ref, str(out), cache_dir, evaluator_box)
 
     tasks = BoundedTasks(submit, default_in_flight(), timeout=task_timeout(params))
     for shard_id, members in plan:

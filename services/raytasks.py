@@ -8,6 +8,7 @@ that runs past its timeout is cancelled and reported, so one object cannot stall
 
 from __future__ import annotations
 
+import functools
 import os
 import time
 from collections import deque
@@ -70,6 +71,20 @@ def init_ray(workers: int | None, address: str | None) -> None:
         log_to_driver=False,
         object_store_memory=LOCAL_OBJECT_STORE_BYTES,
     )
+
+
+@functools.lru_cache(maxsize=1)
+def fetch_once(ref: Any) -> Any:
+    """The value behind ``ref`` (an ObjectRef), fetched and unpickled once per worker process.
+
+    Ray resolves an ObjectRef passed as a task's argument before every call: the job's
+    evaluator (700 kB) cost each shard task about 10 ms of fetching and unpickling. Passed
+    inside a tuple instead, the ref reaches the task as it is and this keeps its value for
+    the tasks after; the last value asked for is kept (a worker serves one job at a time).
+    """
+    import ray
+
+    return ray.get(ref)
 
 
 def default_in_flight() -> int:

@@ -109,3 +109,27 @@ def test_workers_are_recycled_after_a_number_of_objects_not_of_tasks():
     assert tasks_per_worker(1) == OBJECTS_PER_WORKER
     assert tasks_per_worker(4) == OBJECTS_PER_WORKER // 4
     assert tasks_per_worker(OBJECTS_PER_WORKER * 2) == 1  # a huge shard: one task a worker
+
+
+def test_a_boxed_ref_is_fetched_once_per_worker_and_a_new_one_replaces_it(ray_session):
+    from gmd.services.raytasks import fetch_once
+
+    @ray_session.remote(num_cpus=1)
+    def fetched(box):
+        import os
+
+        value = fetch_once(box[0])
+        # Counts the calls that saw this very object: 1 every time if it were fetched anew.
+        value["calls"] = value.get("calls", 0) + 1
+        return os.getpid(), value["calls"], value["job"]
+
+    first, second = ray_session.put({"job": 1}), ray_session.put({"job": 2})
+    calls_by_worker = {}
+    for pid, calls, job in ray_session.get([fetched.remote((first,)) for _ in range(8)]):
+        assert job == 1
+        calls_by_worker.setdefault(pid, []).append(calls)
+    assert sorted(sum(calls_by_worker.values(), [])) != [1] * 8
+    for calls in calls_by_worker.values():
+        assert sorted(calls) == list(range(1, len(calls) + 1))
+    replaced = ray_session.get([fetched.remote((second,)) for _ in range(4)])
+    assert {job for _, _, job in replaced} == {2}
