@@ -112,3 +112,34 @@ def test_the_service_benchmark_runs_both_modes_and_worker_counts_and_judges_its_
     assert report["goals"]["met"] is False  # two objects: too few to claim anything
     assert set(report["goals"]["met_by"]) == set(throughput)
     assert report["api_latency"]["requests"] == 100
+
+
+def test_repeated_worker_counts_alternate_and_pool_by_worker_time():
+    from gmd.services.bench.service import pooled, worker_order
+
+    assert worker_order(1) == [1, 2]
+    assert worker_order(2) == [1, 2, 2, 1]  # a steady drift falls on both counts alike
+    assert worker_order(3) == [1, 2, 2, 1, 1, 2]
+
+    def run(span, workers, object_seconds, writing):
+        worker_seconds = workers * span
+        overhead = 1 - object_seconds / worker_seconds
+        return {
+            "objects": 10,
+            "job_seconds": span,
+            "objects_per_minute": 10 / span * 60,
+            "worker_seconds": worker_seconds,
+            "object_seconds": object_seconds,
+            "overhead_share": overhead,
+            "outside_objects": {"shard_writing": writing, "between_tasks": overhead - writing},
+        }
+
+    short, long = run(50, 2, 95, 0.02), run(150, 2, 270, 0.06)
+    assert pooled([short]) is short
+    both = pooled([short, long])
+    # 20 objects in 200 s; the long run's 300 worker-seconds weigh three times the short's.
+    assert both["objects_per_minute"] == pytest.approx(6.0)
+    assert both["overhead_share"] == pytest.approx(1 - 365 / 400)
+    assert both["outside_objects"]["shard_writing"] == pytest.approx((0.02 + 3 * 0.06) / 4)
+    assert sum(both["outside_objects"].values()) == pytest.approx(both["overhead_share"])
+    assert both["runs"] == [short, long] and both["job_seconds"] == 100

@@ -157,17 +157,29 @@ def _service_parser(kinds) -> None:
         help="how jobs meet Ray: 'service' (a running cluster and coordinator, its first job "
         "and the next), 'one-shot' (gmd run); comma-separated (service,one-shot)",
     )
+    service.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        help="runs of each worker count, in the order 1, 2, 2, 1, ..., pooled (1)",
+    )
     service.set_defaults(handler=_service)
 
 
 def _service(args) -> int:
     from gmd.services.bench.service import bench_service
 
-    if args.objects < 2 or args.seconds <= 0:
-        raise ValueError("--objects must be at least 2 and --seconds positive")
+    if args.objects < 2 or args.seconds <= 0 or args.rounds < 1:
+        raise ValueError("--objects must be at least 2, --seconds positive, --rounds 1 or more")
     modes = tuple(mode.strip() for mode in args.modes.split(",") if mode.strip())
     report = bench_service(
-        args.objects, args.grid_step, args.angles, args.seconds, args.shard_size, modes
+        args.objects,
+        args.grid_step,
+        args.angles,
+        args.seconds,
+        args.shard_size,
+        modes,
+        args.rounds,
     )
     print(json.dumps(report, indent=2))
     return 0

@@ -10,10 +10,12 @@ import json
 import os
 import shutil
 import socket
+import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +48,7 @@ def bench_service(
     seconds: float = 10.0,
     shard_size: int = 1,
     modes: tuple[str, ...] = MODES,
+    rounds: int = 1,
 ) -> dict[str, Any]:
     """The factory's own costs, on this machine, in one run.
 
@@ -65,11 +68,16 @@ def bench_service(
        requests per second for ``seconds`` while a coordinator runs a job.
 
     The goals are judged on the service's next job; the first job and the one-shot runner
-    are judged beside it.
+    are judged beside it. With ``rounds`` above 1 every worker count runs that many times,
+    in the order ``worker_order`` gives (1, 2, 2, 1, ...), and each count's runs are pooled
+    (``pooled``): the machine's speed drifts over minutes, and a drift then falls on both
+    counts alike instead of on the speedup.
     """
     unknown = set(modes) - set(MODES)
     if unknown or not modes:
         raise ValueError(f"modes are some of {MODES}, got {sorted(modes)}")
+    if rounds < 1:
+        raise ValueError(f"rounds is a count of runs of each worker count, got {rounds}")
     work = Path(tempfile.mkdtemp(prefix="gmd-bench-service-"))
     cache = work / "cache"
     env = {
@@ -97,16 +105,20 @@ def bench_service(
         "--shard-size",
         str(shard_size),
     ]
-    throughput: dict[str, dict[str, Any]] = {}
-    for workers in (1, 2):
+    legs: dict[str, dict[str, list[dict[str, Any]]]] = {}
+    for leg, workers in enumerate(worker_order(rounds)):
         if "service" in modes:
-            first, after = _service_jobs(work / f"service-{workers}", env, gmd, job, workers)
-            throughput.setdefault("service_first_job", {})[str(workers)] = first
-            throughput.setdefault("service_next_job", {})[str(workers)] = after
+            first, after = _service_jobs(work / f"service-{workers}-{leg}", env, gmd, job, workers)
+            legs.setdefault("service_first_job", {}).setdefault(str(workers), []).append(first)
+            legs.setdefault("service_next_job", {}).setdefault(str(workers), []).append(after)
         if "one-shot" in modes:
-            throughput.setdefault("one_shot", {})[str(workers)] = _one_shot_job(
-                work / f"one-shot-{workers}", env, gmd, job, workers
+            legs.setdefault("one_shot", {}).setdefault(str(workers), []).append(
+                _one_shot_job(work / f"one-shot-{workers}-{leg}", env, gmd, job, workers)
             )
+    throughput = {
+        name: {workers: pooled(runs) for workers, runs in by_workers.items()}
+        for name, by_workers in legs.items()
+    }
     speedup = {
         name: runs["2"]["objects_per_minute"] / runs["1"]["objects_per_minute"]
         for name, runs in throughput.items()
@@ -123,7 +135,8 @@ def bench_service(
         "date": datetime.date.today().isoformat(),
         "machine": machine(),
         "command": f"gmd bench service --objects {n_objects} --grid-step {grid_step} "
-        f"--angles {n_angles} --shard-size {shard_size} --modes {','.join(modes)}",
+        f"--angles {n_angles} --shard-size {shard_size} --modes {','.join(modes)} "
+        f"--rounds {rounds}",
         "throughput": throughput,
         "speedup_2_over_1": speedup,
         "goals": {
@@ -134,6 +147,40 @@ def bench_service(
             "met": goals.get("service_next_job"),
         },
         "api_latency": latency,
+    }
+
+
+def worker_order(rounds: int) -> list[int]:
+    """Worker counts in the order their jobs run: 1, 2, then 2, 1, and so on, each round the
+    last one reversed, so that a steady drift of the machine's speed falls on both counts."""
+    return [w for r in range(rounds) for w in ((1, 2) if r % 2 == 0 else (2, 1))]
+
+
+def pooled(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Several runs of one job with one worker count (``_costs`` of each) as one: objects a
+    minute over their summed wall time, the shares of worker time weighted by each run's
+    worker time, the mean job and object seconds; each run is listed under ``runs``. One
+    run is returned as it is."""
+    if len(runs) == 1:
+        return runs[0]
+    worker_seconds = sum(run["worker_seconds"] for run in runs)
+
+    def share(get: Callable[[dict[str, Any]], float]) -> float:
+        return sum(get(run) * run["worker_seconds"] for run in runs) / worker_seconds
+
+    spans = [run["job_seconds"] for run in runs]
+    return {
+        "objects": runs[0]["objects"],
+        "job_seconds": statistics.fmean(spans),
+        "objects_per_minute": sum(run["objects"] for run in runs) / sum(spans) * 60,
+        "worker_seconds": worker_seconds,
+        "object_seconds": statistics.fmean(run["object_seconds"] for run in runs),
+        "overhead_share": share(lambda run: run["overhead_share"]),
+        "outside_objects": {
+            part: share(lambda run, part=part: run["outside_objects"][part])
+            for part in runs[0]["outside_objects"]
+        },
+        "runs": runs,
     }
 
 
@@ -152,8 +199,10 @@ def _costs(
     ray = workers * timings["ray_seconds"]  # every worker waits for Ray
     tasks = timings["task_seconds"]
     return {
+        "objects": n_objects,
         "job_seconds": span,
         "objects_per_minute": n_objects / span * 60,
+        "worker_seconds": worker_seconds,
         "object_seconds": object_seconds,
         "overhead_share": 1 - object_seconds / worker_seconds,
         # Where the worker time outside objects went, as shares of all worker time.
