@@ -167,7 +167,7 @@ class ShardWriter:
         self._depth = None
         self._small: dict[str, list[np.ndarray]] = {name: [] for name in SMALL_ARRAYS}
 
-    def _create_array(self, name: str, values: np.ndarray, chunk_rows: int):
+    def _create_array(self, name: str, values: np.ndarray, chunk_rows: int) -> Any:
         array = self._group.create_array(
             name,
             shape=values.shape,
@@ -228,11 +228,11 @@ class ShardWriter:
                     "its schema: build it with gmd.schema.tables"
                 )
         # (name, values, images per chunk) of every array not written yet.
-        arrays = [
-            (name, np.concatenate(parts) if parts else np.zeros((0, *shape), dtype), SMALL_CHUNK)
-            for name, (shape, dtype) in SMALL_ARRAYS.items()
-            for parts in [self._small[name]]
-        ]
+        arrays = []
+        for name, (shape, dtype) in SMALL_ARRAYS.items():
+            parts = self._small[name]
+            values = np.concatenate(parts) if parts else np.zeros((0, *shape), dtype)
+            arrays.append((name, values, SMALL_CHUNK))
         if self._depth is None:  # no image at all: every object of the shard failed
             arrays.append(("depth", np.zeros((0, *self._frame), np.float32), 1))
         # Created side by side: each array costs a few file operations of zarr's (metadata,

@@ -128,7 +128,7 @@ def test_a_boxed_ref_is_fetched_once_per_worker_and_a_new_one_replaces_it(ray_se
     for pid, calls, job in ray_session.get([fetched.remote((first,)) for _ in range(8)]):
         assert job == 1
         calls_by_worker.setdefault(pid, []).append(calls)
-    assert sorted(sum(calls_by_worker.values(), [])) != [1] * 8
+    assert max(len(calls) for calls in calls_by_worker.values()) > 1  # a worker ran again
     for calls in calls_by_worker.values():
         assert sorted(calls) == list(range(1, len(calls) + 1))
     replaced = ray_session.get([fetched.remote((second,)) for _ in range(4)])
