@@ -15,7 +15,6 @@ import os
 import shutil
 import uuid
 from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -168,16 +167,14 @@ class ShardWriter:
         self._small: dict[str, list[np.ndarray]] = {name: [] for name in SMALL_ARRAYS}
 
     def _create_array(self, name: str, values: np.ndarray, chunk_rows: int) -> Any:
-        array = self._group.create_array(
+        # Created with its values in one call: zarr's CPU work per array (metadata, dtype,
+        # codecs, about 3 ms) is the floor of a small shard's writing.
+        return self._group.create_array(
             name,
-            shape=values.shape,
+            data=values,
             chunks=(chunk_rows, *(max(side, 1) for side in values.shape[1:])),
-            dtype=values.dtype,
             compressors=self._compressor,
         )
-        if len(values):
-            array[:] = values
-        return array
 
     def add_images(
         self,
@@ -227,19 +224,15 @@ class ShardWriter:
                     f"a shard's {schema.metadata[b'table'].decode()} table must be in "
                     "its schema: build it with gmd.schema.tables"
                 )
-        # (name, values, images per chunk) of every array not written yet.
-        arrays = []
+        # One after another: zarr's work here is CPU-bound, and side by side in threads the
+        # four small arrays took 15-17 ms of CPU against 12 one after another (an ad-hoc
+        # timing); a shard's whole writing showed no difference either way.
         for name, (shape, dtype) in SMALL_ARRAYS.items():
             parts = self._small[name]
             values = np.concatenate(parts) if parts else np.zeros((0, *shape), dtype)
-            arrays.append((name, values, SMALL_CHUNK))
+            self._create_array(name, values, SMALL_CHUNK)
         if self._depth is None:  # no image at all: every object of the shard failed
-            arrays.append(("depth", np.zeros((0, *self._frame), np.float32), 1))
-        # Created side by side: each array costs a few file operations of zarr's (metadata,
-        # chunk), which overlap across arrays; one after another they were a third of a
-        # one-object shard's writing.
-        with ThreadPoolExecutor(len(arrays)) as pool:
-            list(pool.map(lambda array: self._create_array(*array), arrays))
+            self._create_array("depth", np.zeros((0, *self._frame), np.float32), 1)
         write_parquet(grasps, self.path / "grasps.parquet")
         write_parquet(objects, self.path / "objects.parquet")
         fsync_tree(self.path)

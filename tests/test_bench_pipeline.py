@@ -1,12 +1,16 @@
 """`gmd bench pipeline`: the cost of a job, stage by stage, and its projection."""
 
 import json
+import tempfile
+from pathlib import Path
 
+import pybullet_data
 import pytest
 
 from gmd.schema.metrics import GROUP_SPECS
 from gmd.services.bench.pipeline import PAPER_CORPUS, bench_pipeline
 from gmd.services.cli import main
+from gmd.workers.corpus import discover_corpus
 from gmd.workers.pipeline import TIMED_STAGES
 
 pytestmark = pytest.mark.bench
@@ -87,7 +91,10 @@ def test_the_command_prints_and_writes_the_report(tmp_path, capsys):
 def test_the_service_benchmark_runs_both_modes_and_worker_counts_and_judges_its_goals():
     from gmd.services.bench.service import bench_service
 
-    report = bench_service(n_objects=2, grid_step=0.03, n_angles=4, seconds=1.0)
+    before = set(Path(tempfile.gettempdir()).glob("gmd-bench-service-*"))
+    report = bench_service(n_objects=2, grid_step=0.03, n_angles=4, seconds=1.0, ceiling_rounds=1)
+    # Its datasets were only measured: the benchmark removes its work folder.
+    assert set(Path(tempfile.gettempdir()).glob("gmd-bench-service-*")) <= before
     throughput = report["throughput"]
     assert set(throughput) == {"service_first_job", "service_next_job", "one_shot"}
     for name, runs in throughput.items():
@@ -109,9 +116,49 @@ def test_the_service_benchmark_runs_both_modes_and_worker_counts_and_judges_its_
         # (claimed, evaluator checked, dataset created) is counted before the job's clock.
         assert one_shot["ray_start"] > first["ray_start"] > 0 and after["ray_start"] == 0
         assert one_shot["job_setup"] == 0 and first["job_setup"] > 0 and after["job_setup"] > 0
+    ceiling = report["machine_ceiling"]
+    # Measured before the jobs and after them; one round: one process alone, then two.
+    assert [(len(m["alone"]), len(m["two"])) for m in ceiling["measurements"]] == [(1, 2)] * 2
+    runs = [run for m in ceiling["measurements"] for run in m["alone"] + m["two"]]
+    assert all(run["failed_objects"] == 0 and run["cpu_seconds"] > 0 for run in runs)
+    assert ceiling["speedup"] == pytest.approx(
+        2 * ceiling["alone_seconds"] / ceiling["side_by_side_seconds"]
+    )
+    for name, speedup in report["speedup_2_over_1"].items():
+        assert report["speedup_of_ceiling"][name] == pytest.approx(speedup / ceiling["speedup"])
     assert report["goals"]["met"] is False  # two objects: too few to claim anything
     assert set(report["goals"]["met_by"]) == set(throughput)
     assert report["api_latency"]["requests"] == 100
+
+
+def test_the_warmed_cache_is_the_one_a_job_reads(tmp_path, monkeypatch):
+    from gmd.services.bench.service import warm_cache
+    from gmd.workers.pipeline import JobParams, process_object
+
+    entries = discover_corpus(Path(pybullet_data.getDataPath()) / "random_urdfs")[:1]
+    warm_cache(entries, tmp_path)
+    warmed = sorted((tmp_path / "prepared").iterdir())
+    assert len(warmed) == 1 and (warmed[0] / "prepared.json").exists()
+    # A job's worker finds its cache through $GMD_CACHE_DIR: a hit adds no entry.
+    monkeypatch.setenv("GMD_CACHE_DIR", str(tmp_path))
+    params = JobParams.from_options(grid_step=0.03, angles=4, views=1, image_size=64)
+    assert process_object(entries[0], params).row["status"] == "ok"
+    assert sorted((tmp_path / "prepared").iterdir()) == warmed
+
+
+def test_the_machine_ceiling_pools_its_measurements_by_their_medians():
+    from gmd.services.bench.service import pooled_ceiling
+
+    def runs(*seconds):
+        return [{"wall_seconds": s, "cpu_seconds": s * 0.9, "failed_objects": 0} for s in seconds]
+
+    before = {"objects": 4, "rounds": 1, "alone": runs(10.0), "two": runs(12.0, 14.0)}
+    after = {"objects": 4, "rounds": 1, "alone": runs(11.0), "two": runs(13.0, 16.0)}
+    ceiling = pooled_ceiling([before, after])
+    # Medians: alone 10.5 s, a process of the two 13.5 s; two do twice the work meanwhile.
+    assert ceiling["speedup"] == pytest.approx(2 * 10.5 / 13.5)
+    assert ceiling["cpu_growth"] == pytest.approx(13.5 / 10.5 - 1)
+    assert ceiling["measurements"] == [before, after]
 
 
 def test_repeated_worker_counts_alternate_and_pool_by_worker_time():

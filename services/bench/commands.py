@@ -163,14 +163,24 @@ def _service_parser(kinds) -> None:
         default=1,
         help="runs of each worker count, in the order 1, 2, 2, 1, ..., pooled (1)",
     )
+    service.add_argument(
+        "--ceiling-rounds",
+        type=int,
+        default=3,
+        help="rounds of one process alone and two side by side, before the jobs and after, "
+        "for the machine's own ceiling on the speedup; 0 skips it (3)",
+    )
     service.set_defaults(handler=_service)
 
 
 def _service(args) -> int:
     from gmd.services.bench.service import bench_service
 
-    if args.objects < 2 or args.seconds <= 0 or args.rounds < 1:
-        raise ValueError("--objects must be at least 2, --seconds positive, --rounds 1 or more")
+    if args.objects < 2 or args.seconds <= 0 or args.rounds < 1 or args.ceiling_rounds < 0:
+        raise ValueError(
+            "--objects must be at least 2, --seconds positive, --rounds 1 or more, "
+            "--ceiling-rounds 0 or more"
+        )
     modes = tuple(mode.strip() for mode in args.modes.split(",") if mode.strip())
     report = bench_service(
         args.objects,
@@ -180,6 +190,7 @@ def _service(args) -> int:
         args.shard_size,
         modes,
         args.rounds,
+        args.ceiling_rounds,
     )
     print(json.dumps(report, indent=2))
     return 0

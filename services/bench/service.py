@@ -7,7 +7,10 @@ from __future__ import annotations
 import asyncio
 import datetime
 import json
+import multiprocessing
 import os
+import queue
+import resource
 import shutil
 import socket
 import statistics
@@ -28,13 +31,17 @@ from gmd.services.bench import machine
 from gmd.services.coordinator import submit_job
 from gmd.services.raytasks import LOCAL_OBJECT_STORE_BYTES
 from gmd.services.store import JobStore, sqlite_url
-from gmd.workers.corpus import discover_corpus
+from gmd.workers.corpus import CorpusEntry, discover_corpus
 from gmd.workers.gripper import GripperSpec
 from gmd.workers.meshes import load_mesh
-from gmd.workers.pipeline import JobParams
+from gmd.workers.pipeline import JobParams, evaluator_for, process_object
 from gmd.workers.preparation import prepare_object
 
 SPEEDUP_GOAL, OVERHEAD_GOAL, GOAL_OBJECTS = 1.8, 0.05, 20
+# The objects each process of the machine's ceiling works through, after one to warm up:
+# about 4 s at the benchmark's density, long enough to outlast a scheduler's quantum.
+CEILING_OBJECTS = 4
+CEILING_TIMEOUT_S = 900
 # How a job meets Ray. "service": the deployed factory, a Ray cluster up before jobs come and
 # a long-running coordinator; its first job after it starts, and the next one (the steady
 # state, its workers warm). "one-shot": `gmd run`, which starts a Ray of its own per job.
@@ -49,6 +56,7 @@ def bench_service(
     shard_size: int = 1,
     modes: tuple[str, ...] = MODES,
     rounds: int = 1,
+    ceiling_rounds: int = 3,
 ) -> dict[str, Any]:
     """The factory's own costs, on this machine, in one run.
 
@@ -64,7 +72,13 @@ def bench_service(
        evaluator checked, the dataset created), starting or joining Ray (every worker waits
        for it), the shard tasks' writing, and the time between tasks (a worker's start and
        import of the pipeline, scheduling, the idle tail after a worker's last shard).
-    3. API latency: ``gmd serve`` on localhost answering ``GET /v1/jobs/{id}`` at 100
+    3. The machine's ceiling (``machine_ceiling``), before the first job and after the last,
+       ``ceiling_rounds`` rounds each (0: not measured): how much faster two processes doing
+       the job's own object work side by side, with no Ray and no factory around them, get
+       through it than one alone. A shared or virtual machine whose cores slow each other
+       gives less than 2, and no factory gives more; reported beside the goal (the speedup
+       over it, ``speedup_of_ceiling``), never instead of it.
+    4. API latency: ``gmd serve`` on localhost answering ``GET /v1/jobs/{id}`` at 100
        requests per second for ``seconds`` while a coordinator runs a job.
 
     The goals are judged on the service's next job; the first job and the one-shot runner
@@ -78,6 +92,8 @@ def bench_service(
         raise ValueError(f"modes are some of {MODES}, got {sorted(modes)}")
     if rounds < 1:
         raise ValueError(f"rounds is a count of runs of each worker count, got {rounds}")
+    if ceiling_rounds < 0:
+        raise ValueError(f"ceiling_rounds is a count of rounds (0: none), got {ceiling_rounds}")
     work = Path(tempfile.mkdtemp(prefix="gmd-bench-service-"))
     cache = work / "cache"
     env = {
@@ -87,8 +103,8 @@ def bench_service(
         "RAY_AUTH_MODE": "disabled",
     }
     corpus = Path(pybullet_data.getDataPath()) / "random_urdfs"
-    for entry in discover_corpus(corpus)[:n_objects]:  # warm the cache: runs skip preparing
-        prepare_object(load_mesh(entry.path), GripperSpec(), cache_dir=cache / "prepared")
+    entries = discover_corpus(corpus)[:n_objects]
+    warm_cache(entries, cache)
     gmd = [sys.executable, "-m", "gmd.services.cli"]
     job = [
         str(corpus),
@@ -105,16 +121,29 @@ def bench_service(
         "--shard-size",
         str(shard_size),
     ]
-    legs: dict[str, dict[str, list[dict[str, Any]]]] = {}
-    for leg, workers in enumerate(worker_order(rounds)):
-        if "service" in modes:
-            first, after = _service_jobs(work / f"service-{workers}-{leg}", env, gmd, job, workers)
-            legs.setdefault("service_first_job", {}).setdefault(str(workers), []).append(first)
-            legs.setdefault("service_next_job", {}).setdefault(str(workers), []).append(after)
-        if "one-shot" in modes:
-            legs.setdefault("one_shot", {}).setdefault(str(workers), []).append(
-                _one_shot_job(work / f"one-shot-{workers}-{leg}", env, gmd, job, workers)
-            )
+    params = JobParams.from_options(
+        grid_step=grid_step, angles=n_angles, views=2, image_size=200, shard_size=shard_size
+    )
+    sample = entries[:CEILING_OBJECTS]
+    try:
+        ceiling = [machine_ceiling(sample, params, cache, ceiling_rounds)] if ceiling_rounds else []
+        legs: dict[str, dict[str, list[dict[str, Any]]]] = {}
+        for leg, workers in enumerate(worker_order(rounds)):
+            if "service" in modes:
+                first, after = _service_jobs(
+                    work / f"service-{workers}-{leg}", env, gmd, job, workers
+                )
+                legs.setdefault("service_first_job", {}).setdefault(str(workers), []).append(first)
+                legs.setdefault("service_next_job", {}).setdefault(str(workers), []).append(after)
+            if "one-shot" in modes:
+                legs.setdefault("one_shot", {}).setdefault(str(workers), []).append(
+                    _one_shot_job(work / f"one-shot-{workers}-{leg}", env, gmd, job, workers)
+                )
+        if ceiling_rounds:
+            ceiling.append(machine_ceiling(sample, params, cache, ceiling_rounds))
+        latency = _api_latency(work, env, gmd, seconds)
+    finally:  # the datasets were only measured: nobody reads them afterwards
+        shutil.rmtree(work, ignore_errors=True)
     throughput = {
         name: {workers: pooled(runs) for workers, runs in by_workers.items()}
         for name, by_workers in legs.items()
@@ -129,16 +158,21 @@ def bench_service(
         and n_objects >= GOAL_OBJECTS
         for name, runs in throughput.items()
     }
-    latency = _api_latency(work, env, gmd, seconds)
+    side_by_side = pooled_ceiling(ceiling) if ceiling else None
     return {
         "benchmark": "service",
         "date": datetime.date.today().isoformat(),
         "machine": machine(),
         "command": f"gmd bench service --objects {n_objects} --grid-step {grid_step} "
         f"--angles {n_angles} --shard-size {shard_size} --modes {','.join(modes)} "
-        f"--rounds {rounds}",
+        f"--rounds {rounds} --ceiling-rounds {ceiling_rounds}",
         "throughput": throughput,
         "speedup_2_over_1": speedup,
+        # Beside the goal, not part of it: what this machine allows two processes at all.
+        "machine_ceiling": side_by_side,
+        "speedup_of_ceiling": None
+        if side_by_side is None
+        else {name: value / side_by_side["speedup"] for name, value in speedup.items()},
         "goals": {
             "speedup_at_least": SPEEDUP_GOAL,
             "overhead_below": OVERHEAD_GOAL,
@@ -148,6 +182,13 @@ def bench_service(
         },
         "api_latency": latency,
     }
+
+
+def warm_cache(entries: list[CorpusEntry], cache: Path) -> None:
+    """Prepare ``entries`` into the cache root ``cache`` (the jobs' ``$GMD_CACHE_DIR``), so
+    that no job of the benchmark prepares: every one, its first included, sees the same."""
+    for entry in entries:
+        prepare_object(load_mesh(entry.path), GripperSpec(), cache_dir=cache)
 
 
 def worker_order(rounds: int) -> list[int]:
@@ -182,6 +223,92 @@ def pooled(runs: list[dict[str, Any]]) -> dict[str, Any]:
         },
         "runs": runs,
     }
+
+
+def machine_ceiling(
+    entries: list[CorpusEntry], params: JobParams, cache: Path, rounds: int
+) -> dict[str, Any]:
+    """How much faster two processes side by side get through the objects ``entries`` than
+    one alone, with no Ray and no factory around them: the most two workers can gain on this
+    machine.
+
+    Each process imports the pipeline, loads the job's evaluator and annotates the first
+    entry once to warm up, waits for the others at a barrier, then annotates every entry;
+    only that is timed. One process and two run in the order ``worker_order(rounds)`` gives.
+    """
+    spawn = multiprocessing.get_context("spawn")  # a fresh interpreter, as a Ray worker's
+    measured: dict[int, list[dict[str, float]]] = {1: [], 2: []}
+    for processes in worker_order(rounds):
+        measured[processes] += _side_by_side(spawn, processes, entries, params, cache)
+    return {"objects": len(entries), "rounds": rounds, "alone": measured[1], "two": measured[2]}
+
+
+def pooled_ceiling(ceilings: list[dict[str, Any]]) -> dict[str, Any]:
+    """Several ``machine_ceiling`` measurements as one: the speedup two processes side by side
+    gave over one alone (twice the median seconds alone over the median seconds of a process
+    of the two), and how much more CPU time the same objects took beside another process."""
+    alone = [run for ceiling in ceilings for run in ceiling["alone"]]
+    two = [run for ceiling in ceilings for run in ceiling["two"]]
+
+    def median(runs: list[dict[str, float]], key: str) -> float:
+        return statistics.median(run[key] for run in runs)
+
+    return {
+        "objects": ceilings[0]["objects"],
+        "alone_seconds": median(alone, "wall_seconds"),
+        "side_by_side_seconds": median(two, "wall_seconds"),
+        "cpu_growth": median(two, "cpu_seconds") / median(alone, "cpu_seconds") - 1,
+        "speedup": 2 * median(alone, "wall_seconds") / median(two, "wall_seconds"),
+        "measurements": ceilings,
+    }
+
+
+def _side_by_side(
+    spawn: Any, processes: int, entries: list[CorpusEntry], params: JobParams, cache: Path
+) -> list[dict[str, float]]:
+    barrier, results = spawn.Barrier(processes), spawn.Queue()
+    started = [
+        spawn.Process(
+            target=_timed_objects, args=(entries, params.to_dict(), str(cache), barrier, results)
+        )
+        for _ in range(processes)
+    ]
+    for process in started:
+        process.start()
+    try:
+        return [results.get(timeout=CEILING_TIMEOUT_S) for _ in started]
+    except queue.Empty:
+        raise RuntimeError(
+            f"a process of the machine's ceiling did not finish in {CEILING_TIMEOUT_S} s "
+            f"(exit codes {[process.exitcode for process in started]})"
+        ) from None
+    finally:
+        for process in started:
+            process.join(timeout=60)
+            if process.is_alive():
+                process.kill()
+
+
+def _timed_objects(
+    entries: list[CorpusEntry], params: dict[str, Any], cache: str, barrier: Any, results: Any
+) -> None:
+    job = JobParams.from_dict(params)
+    evaluator = evaluator_for(job.evaluator)
+    process_object(entries[0], job, cache_dir=Path(cache), evaluator=evaluator)
+    barrier.wait()
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)  # the mesh's sandbox is a child
+    wall, cpu = time.perf_counter(), time.process_time()
+    rows = [process_object(e, job, cache_dir=Path(cache), evaluator=evaluator).row for e in entries]
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    results.put(
+        {
+            "wall_seconds": time.perf_counter() - wall,
+            "cpu_seconds": time.process_time()
+            - cpu
+            + (after.ru_utime + after.ru_stime - children.ru_utime - children.ru_stime),
+            "failed_objects": sum(row["status"] != "ok" for row in rows),
+        }
+    )
 
 
 def _costs(
