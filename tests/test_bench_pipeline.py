@@ -146,6 +146,18 @@ def test_the_warmed_cache_is_the_one_a_job_reads(tmp_path, monkeypatch):
     assert sorted((tmp_path / "prepared").iterdir()) == warmed
 
 
+def test_a_process_of_the_machine_ceiling_that_dies_is_reported_at_once(tmp_path):
+    from gmd.services.bench.service import machine_ceiling
+    from gmd.workers.pipeline import JobParams
+
+    entries = discover_corpus(Path(pybullet_data.getDataPath()) / "random_urdfs")[:1]
+    # The evaluator cannot be loaded: each process dies before the barrier, and the other
+    # of a pair would wait there for ever.
+    params = JobParams(evaluator=str(tmp_path / "no-evaluator"))
+    with pytest.raises(RuntimeError, match="a process of the machine's ceiling exited with"):
+        machine_ceiling(entries, params, tmp_path, rounds=1)
+
+
 def test_the_machine_ceiling_pools_its_measurements_by_their_medians():
     from gmd.services.bench.service import pooled_ceiling
 

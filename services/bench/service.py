@@ -275,18 +275,31 @@ def _side_by_side(
     ]
     for process in started:
         process.start()
+    deadline = time.monotonic() + CEILING_TIMEOUT_S
+    measured: list[dict[str, float]] = []
     try:
-        return [results.get(timeout=CEILING_TIMEOUT_S) for _ in started]
-    except queue.Empty:
-        raise RuntimeError(
-            f"a process of the machine's ceiling did not finish in {CEILING_TIMEOUT_S} s "
-            f"(exit codes {[process.exitcode for process in started]})"
-        ) from None
+        while len(measured) < processes:
+            try:
+                measured.append(results.get(timeout=1.0))
+                continue
+            except queue.Empty:
+                pass
+            # A process that died leaves the other waiting at the barrier: say so at once.
+            crashed = [process.exitcode for process in started if process.exitcode]
+            if crashed or time.monotonic() > deadline:
+                for process in started:
+                    process.kill()
+                raise RuntimeError(
+                    "a process of the machine's ceiling "
+                    + (f"exited with {crashed}" if crashed else f"ran over {CEILING_TIMEOUT_S} s")
+                )
+        return measured
     finally:
         for process in started:
             process.join(timeout=60)
             if process.is_alive():
                 process.kill()
+                process.join()
 
 
 def _timed_objects(
