@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import platform
+import resource
 
 
 def machine() -> str:
@@ -23,3 +24,10 @@ def machine() -> str:
     except OSError:
         pass
     return f"{model}, {os.cpu_count()} cores"
+
+
+def children_cpu_seconds() -> float:
+    """CPU seconds of this process's children that have ended (the mesh sandbox's forks, which
+    load and prepare): an object's CPU time is its process's plus its children's."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime

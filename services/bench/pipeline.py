@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from gmd.schema.metrics import GROUP_SPECS
-from gmd.services.bench import machine
+from gmd.services.bench import children_cpu_seconds, machine
 from gmd.workers.corpus import demo_corpus
 from gmd.workers.physics import world_for
 from gmd.workers.pipeline import JobParams, evaluator_for, process_object, write_results
@@ -40,7 +40,7 @@ def _pipeline_task(entry, params_dict: dict, cache_dir: str, dataset_root: str) 
     renderer_for(params.camera.width, params.camera.height)
     world_for(params.gripper)
     startup = time.perf_counter() - started
-    children_before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    children_before = children_cpu_seconds()
     cpu_before = time.process_time()
     result = process_object(entry, params, Path(cache_dir))
     seconds = dict(result.stage_seconds)
@@ -48,12 +48,9 @@ def _pipeline_task(entry, params_dict: dict, cache_dir: str, dataset_root: str) 
     if result.row["status"] == "ok":
         write_results(f"shard-{entry.object_id.replace('/', '_')}", [result], params, dataset_root)
     seconds["write"] = time.perf_counter() - started
-    children = resource.getrusage(resource.RUSAGE_CHILDREN)
     own = resource.getrusage(resource.RUSAGE_SELF)
-    # The sandbox's forked children load and prepare: their CPU time is the object's too.
-    children_cpu = (children.ru_utime - children_before.ru_utime) + (
-        children.ru_stime - children_before.ru_stime
-    )
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)  # for the sandbox's peak RSS
+    children_cpu = children_cpu_seconds() - children_before
     row = result.row
     return {
         "object": entry.object_id,

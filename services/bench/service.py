@@ -10,7 +10,6 @@ import json
 import multiprocessing
 import os
 import queue
-import resource
 import shutil
 import socket
 import statistics
@@ -27,7 +26,7 @@ import numpy as np
 import pybullet_data
 
 from gmd.schema import open_dataset
-from gmd.services.bench import machine
+from gmd.services.bench import children_cpu_seconds, machine
 from gmd.services.coordinator import submit_job
 from gmd.services.raytasks import LOCAL_OBJECT_STORE_BYTES
 from gmd.services.store import JobStore, sqlite_url
@@ -38,6 +37,7 @@ from gmd.workers.pipeline import JobParams, evaluator_for, process_object
 from gmd.workers.preparation import prepare_object
 
 SPEEDUP_GOAL, OVERHEAD_GOAL, GOAL_OBJECTS = 1.8, 0.05, 20
+VIEWS, IMAGE_SIZE = 2, 200  # the benchmark job's images (the factory's cost, not the paper's)
 # The objects each process of the machine's ceiling works through, after one to warm up:
 # about 4 s at the benchmark's density, long enough to outlast a scheduler's quantum.
 CEILING_OBJECTS = 4
@@ -115,14 +115,18 @@ def bench_service(
         "--angles",
         str(n_angles),
         "--views",
-        "2",
+        str(VIEWS),
         "--image-size",
-        "200",
+        str(IMAGE_SIZE),
         "--shard-size",
         str(shard_size),
     ]
-    params = JobParams.from_options(
-        grid_step=grid_step, angles=n_angles, views=2, image_size=200, shard_size=shard_size
+    params = JobParams.from_options(  # the job's, for the ceiling's plain processes
+        grid_step=grid_step,
+        angles=n_angles,
+        views=VIEWS,
+        image_size=IMAGE_SIZE,
+        shard_size=shard_size,
     )
     sample = entries[:CEILING_OBJECTS]
     try:
@@ -309,16 +313,12 @@ def _timed_objects(
     evaluator = evaluator_for(job.evaluator)
     process_object(entries[0], job, cache_dir=Path(cache), evaluator=evaluator)
     barrier.wait()
-    children = resource.getrusage(resource.RUSAGE_CHILDREN)  # the mesh's sandbox is a child
-    wall, cpu = time.perf_counter(), time.process_time()
+    wall, cpu = time.perf_counter(), time.process_time() + children_cpu_seconds()
     rows = [process_object(e, job, cache_dir=Path(cache), evaluator=evaluator).row for e in entries]
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     results.put(
         {
             "wall_seconds": time.perf_counter() - wall,
-            "cpu_seconds": time.process_time()
-            - cpu
-            + (after.ru_utime + after.ru_stime - children.ru_utime - children.ru_stime),
+            "cpu_seconds": time.process_time() + children_cpu_seconds() - cpu,
             "failed_objects": sum(row["status"] != "ok" for row in rows),
         }
     )
