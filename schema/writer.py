@@ -97,7 +97,9 @@ def create_dataset(
             manifest = read_manifest(root)
             if manifest.get("job") != job or manifest.get("gripper") != gripper:
                 raise FileExistsError(
-                    f"{root} holds a dataset of a different job; choose another --out"
+                    f"{root} holds a dataset of a different job (its "
+                    f"{', '.join(_differences(manifest, job, gripper))} differ); "
+                    "choose another --out"
                 )
             return manifest
         manifest = {
@@ -111,6 +113,24 @@ def create_dataset(
         }
         atomic_write_json(root / MANIFEST, manifest, sort_keys=True)
         return manifest
+
+
+def _differences(
+    manifest: dict[str, Any], job: dict[str, Any], gripper: dict[str, Any]
+) -> list[str]:
+    """What of a job an existing dataset's manifest records differently: the job record's
+    entries (``params.seed``, ``objects``, ``shard_plan``, ...) and the gripper."""
+    recorded = manifest.get("job") or {}
+    found = []
+    for key in sorted(recorded.keys() | job.keys()):
+        old, new = recorded.get(key), job.get(key)
+        if isinstance(old, dict) and isinstance(new, dict):
+            found += [
+                f"{key}.{k}" for k in sorted(old.keys() | new.keys()) if old.get(k) != new.get(k)
+            ]
+        elif old != new:
+            found.append(key)
+    return found + (["gripper"] if manifest.get("gripper") != gripper else [])
 
 
 def new_temp_shard(root: str | os.PathLike, shard_id: str) -> Path:

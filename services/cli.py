@@ -51,7 +51,12 @@ def _run_parser(commands) -> None:
 
 def _add_job_options(parser) -> None:
     """What determines a job's output, shared by ``gmd run`` and ``gmd submit``."""
-    parser.add_argument("--shard-size", type=int, default=4, help="objects per shard (default 4)")
+    parser.add_argument(
+        "--shard-size",
+        type=int,
+        default=4,
+        help="objects per shard, at most: the job ends in smaller ones (default 4)",
+    )
     parser.add_argument("--limit", type=int, default=None, help="only the first N objects")
     parser.add_argument("--grid-step", type=float, default=0.005, help="m between centres (0.005)")
     parser.add_argument("--angles", type=int, default=20, help="angles in [-pi/2, pi/2) (20)")

@@ -40,6 +40,16 @@ LOST_WORKER_RETRIES = 3
 # Our own retries of a shard whose task raised (objects fail alone; this is for the rest,
 # such as a full disk). After them the shard is reported failed and the job goes on.
 ERROR_RETRIES = 2
+# A job's end is planned in shards that shrink to one object, so that the workers finish
+# within about an object of each other instead of all but one waiting while the last whole
+# shard runs (4-object shards on 2 workers left them idle 6.7 % of the time: BENCHMARKS.md,
+# run K). A shard holds min(K, ceil(objects left / TAPER_WORKERS)) objects: guided
+# self-scheduling with a fixed divisor, so the last TAPER_WORKERS x (K - 1) objects come in
+# shards of K - 1 down to 1. Fixed, not the cluster's size: a resumed job must plan the same
+# shards whatever its workers. The job record names the plan (SHARD_PLAN), so a dataset
+# written under another plan is never resumed under this one.
+TAPER_WORKERS = 16
+SHARD_PLAN = f"tapered-{TAPER_WORKERS}"
 
 
 @dataclass
@@ -109,13 +119,18 @@ def task_timeout(params: JobParams) -> float:
 
 
 def shard_plan(entries: list[CorpusEntry], shard_size: int) -> list[tuple[str, list[CorpusEntry]]]:
-    """Deterministic shard ids and members: the same corpus always gives the same shards."""
+    """Deterministic shard ids and members: the corpus in order, in shards of ``shard_size``
+    objects that shrink towards the end (``TAPER_WORKERS``); the same corpus and shard size
+    always give the same shards."""
     if shard_size < 1:
         raise ValueError(f"shard size must be at least 1, got {shard_size}")
-    return [
-        (f"shard-{i // shard_size:05d}", entries[i : i + shard_size])
-        for i in range(0, len(entries), shard_size)
-    ]
+    plan, start = [], 0
+    while start < len(entries):
+        left = len(entries) - start
+        size = min(shard_size, -(-left // TAPER_WORKERS))
+        plan.append((f"shard-{len(plan):05d}", entries[start : start + size]))
+        start += size
+    return plan
 
 
 def describe_evaluator(name: str, registry: Path | None = None) -> dict[str, Any]:
@@ -172,6 +187,7 @@ def run_job(
         "objects": [e.object_id for e in entries],
         # A changed evaluator is another job, even under the same name.
         "evaluator_hash": evaluator.get("content_hash"),
+        "shard_plan": SHARD_PLAN,
     }
     create_dataset(out, job=job, gripper=params.gripper.to_dict(), evaluator=evaluator)
     remove_stale_temps(out)

@@ -10,6 +10,7 @@ from gmd.evaluator.model import default_evaluator_path
 from gmd.schema import open_dataset
 from gmd.schema.metrics import GROUP_SPECS, METRIC_GROUPS, METRIC_NAMES, in_force_closure
 from gmd.services.cli import main
+from gmd.services.coordinator import SHARD_PLAN
 
 from .helpers import box_on_table
 
@@ -61,7 +62,9 @@ def test_demo_run_gives_positives_negatives_images_and_a_preview(ray_session, tm
     assert summary["positives"] > 0 and summary["negatives"] > 0
     assert (out / "preview.png").stat().st_size > 0
     ds = open_dataset(str(out))
-    assert ds.shard_ids == ["shard-00000", "shard-00001"]
+    # A job this small is all the shard plan's tapered end: one object a shard.
+    assert ds.shard_ids == ["shard-00000", "shard-00001", "shard-00002"]
+    assert ds.manifest["job"]["shard_plan"] == SHARD_PLAN
     grasps = ds.grasps()
     labels = grasps.column("label").to_numpy()
     assert labels.sum() == summary["positives"]
@@ -115,7 +118,7 @@ def test_demo_run_gives_positives_negatives_images_and_a_preview(ray_session, tm
     # The same command again resumes: nothing is redone, nothing duplicated.
     code, again, _ = _run(capsys, *job)
     assert code == 0
-    assert again["shards_committed"] == 0 and again["shards_already_committed"] == 2
+    assert again["shards_committed"] == 0 and again["shards_already_committed"] == 3
     assert again["grasps"] == summary["grasps"] and again["positives"] == summary["positives"]
     assert open_dataset(str(out)).grasps().num_rows == grasps.num_rows
 

@@ -111,6 +111,27 @@ def test_workers_are_recycled_after_a_number_of_objects_not_of_tasks():
     assert tasks_per_worker(OBJECTS_PER_WORKER * 2) == 1  # a huge shard: one task a worker
 
 
+def test_a_job_ends_in_shards_that_shrink_to_one_object():
+    from gmd.services.coordinator import TAPER_WORKERS, shard_plan
+
+    for count, size in [(200, 4), (201, 4), (300, 7), (2000, 64)]:
+        objects = [f"object-{i}" for i in range(count)]
+        plan = shard_plan(objects, size)
+        assert [shard_id for shard_id, _ in plan] == [f"shard-{i:05d}" for i in range(len(plan))]
+        assert [o for _, members in plan for o in members] == objects  # each once, in order
+        sizes = [len(members) for _, members in plan]
+        assert sizes[0] == size and sizes == sorted(sizes, reverse=True)
+        assert sizes[-TAPER_WORKERS:] == [1] * TAPER_WORKERS
+        # Only the end is smaller: at most the last TAPER_WORKERS x (K - 1) objects.
+        tapered = sum(s for s in sizes if s < size)
+        assert TAPER_WORKERS * (size - 1) - size < tapered <= TAPER_WORKERS * (size - 1)
+    assert [len(m) for _, m in shard_plan(list(range(5)), 1)] == [1] * 5
+    assert [len(m) for _, m in shard_plan(list(range(TAPER_WORKERS)), 4)] == [1] * TAPER_WORKERS
+    assert shard_plan([], 4) == []
+    with pytest.raises(ValueError, match="at least 1"):
+        shard_plan(list(range(3)), 0)
+
+
 def test_a_boxed_ref_is_fetched_once_per_worker_and_a_new_one_replaces_it(ray_session):
     from gmd.services.raytasks import fetch_once
 

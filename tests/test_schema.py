@@ -150,10 +150,16 @@ def test_killed_write_leaves_no_visible_shard(tmp_path):
 
 
 def test_dataset_of_a_different_job_is_not_mixed(tmp_path):
-    create_dataset(tmp_path, job={"seed": 0}, gripper={}, evaluator={})
-    create_dataset(tmp_path, job={"seed": 0}, gripper={}, evaluator={})
+    job = {"params": {"seed": 0, "views": 2}, "objects": ["a"], "shard_plan": "tapered-16"}
+    create_dataset(tmp_path, job=job, gripper={}, evaluator={})
+    create_dataset(tmp_path, job=job, gripper={}, evaluator={})
     with pytest.raises(FileExistsError, match="different job"):
-        create_dataset(tmp_path, job={"seed": 1}, gripper={}, evaluator={})
+        create_dataset(tmp_path, job={**job, "objects": ["b"]}, gripper={}, evaluator={})
+    # The message names what differs: a parameter, the shard plan (an older release's
+    # dataset has none), the gripper.
+    older = {"params": {"seed": 1, "views": 2}, "objects": ["a"]}
+    with pytest.raises(FileExistsError, match=r"its params\.seed, shard_plan, gripper differ"):
+        create_dataset(tmp_path, job=older, gripper={"width": 1}, evaluator={})
 
 
 def test_open_dataset_refuses_what_is_not_a_dataset(tmp_path):

@@ -149,7 +149,12 @@ def _service_parser(kinds) -> None:
     )
     service.add_argument("--grid-step", type=float, default=0.005, help="m (paper: 0.005)")
     service.add_argument("--angles", type=int, default=20, help="grasp angles (paper: 20)")
-    service.add_argument("--shard-size", type=int, default=1, help="objects per shard (1)")
+    service.add_argument(
+        "--shard-size",
+        type=int,
+        default=4,
+        help="objects per shard, at most (default 4, the job's)",
+    )
     service.add_argument("--seconds", type=float, default=10.0, help="API load duration")
     service.add_argument(
         "--modes",

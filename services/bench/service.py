@@ -53,7 +53,7 @@ def bench_service(
     grid_step: float = 0.005,
     n_angles: int = 20,
     seconds: float = 10.0,
-    shard_size: int = 1,
+    shard_size: int = 4,
     modes: tuple[str, ...] = MODES,
     rounds: int = 1,
     ceiling_rounds: int = 3,
