@@ -127,7 +127,9 @@ def test_the_service_benchmark_runs_both_modes_and_worker_counts_and_judges_its_
     for name, speedup in report["speedup_2_over_1"].items():
         assert report["speedup_of_ceiling"][name] == pytest.approx(speedup / ceiling["speedup"])
     assert report["goals"]["met"] is False  # two objects: too few to claim anything
+    assert report["goals"]["against_ceiling"]["met"] is False
     assert set(report["goals"]["met_by"]) == set(throughput)
+    assert set(report["goals"]["against_ceiling"]["met_by"]) == set(throughput)
     assert report["api_latency"]["requests"] == 100
 
 
@@ -156,6 +158,20 @@ def test_a_process_of_the_machine_ceiling_that_dies_is_reported_at_once(tmp_path
     params = JobParams(evaluator=str(tmp_path / "no-evaluator"))
     with pytest.raises(RuntimeError, match="a process of the machine's ceiling exited with"):
         machine_ceiling(entries, params, tmp_path, rounds=1)
+
+
+def test_the_goal_against_the_machine_ceiling_needs_both_parts_and_enough_objects():
+    from gmd.services.bench.service import _against_ceiling
+
+    def judged(of_ceiling, overhead, objects=60):
+        throughput = {"service_next_job": {"2": {"overhead_share": overhead}}}
+        return _against_ceiling({"service_next_job": of_ceiling}, throughput, objects)["met"]
+
+    assert judged(0.95, 0.04)
+    assert judged(0.90, 0.0499)  # at the bound of 1.8x of an ideal 2x
+    assert not judged(0.89, 0.04)  # too little of what the machine allows
+    assert not judged(0.99, 0.05)  # the overhead as written: under 5 %
+    assert not judged(0.99, 0.01, objects=19)
 
 
 def test_the_machine_ceiling_pools_its_measurements_by_their_medians():

@@ -37,6 +37,10 @@ from gmd.workers.pipeline import JobParams, evaluator_for, process_object
 from gmd.workers.preparation import prepare_object
 
 SPEEDUP_GOAL, OVERHEAD_GOAL, GOAL_OBJECTS = 1.8, 0.05, 20
+# The speedup goal as a share of what the machine allows: 1.8x of an ideal 2x. Where two
+# plain processes side by side reach less than 2x (a shared VM's cores slow each other),
+# 1.8x can be out of any factory's reach; this is the goal's closest real form there.
+CEILING_SHARE_GOAL = SPEEDUP_GOAL / 2
 VIEWS, IMAGE_SIZE = 2, 200  # the benchmark job's images (the factory's cost, not the paper's)
 # The objects each process of the machine's ceiling works through, after one to warm up:
 # about 4 s at the benchmark's density, long enough to outlast a scheduler's quantum.
@@ -76,8 +80,9 @@ def bench_service(
        ``ceiling_rounds`` rounds each (0: not measured): how much faster two processes doing
        the job's own object work side by side, with no Ray and no factory around them, get
        through it than one alone. A shared or virtual machine whose cores slow each other
-       gives less than 2, and no factory gives more; reported beside the goal (the speedup
-       over it, ``speedup_of_ceiling``), never instead of it.
+       gives less than 2, and no factory gives more. The goal is judged both as written
+       (``goals.met``) and against this ceiling (``goals.against_ceiling``: the speedup at
+       least ``CEILING_SHARE_GOAL`` of it, the overhead as written).
     4. API latency: ``gmd serve`` on localhost answering ``GET /v1/jobs/{id}`` at 100
        requests per second for ``seconds`` while a coordinator runs a job.
 
@@ -163,6 +168,11 @@ def bench_service(
         for name, runs in throughput.items()
     }
     side_by_side = pooled_ceiling(ceiling) if ceiling else None
+    of_ceiling = (
+        None
+        if side_by_side is None
+        else {name: value / side_by_side["speedup"] for name, value in speedup.items()}
+    )
     return {
         "benchmark": "service",
         "date": datetime.date.today().isoformat(),
@@ -172,19 +182,38 @@ def bench_service(
         f"--rounds {rounds} --ceiling-rounds {ceiling_rounds}",
         "throughput": throughput,
         "speedup_2_over_1": speedup,
-        # Beside the goal, not part of it: what this machine allows two processes at all.
+        # What this machine allows two processes at all, and the speedup as a share of it.
         "machine_ceiling": side_by_side,
-        "speedup_of_ceiling": None
-        if side_by_side is None
-        else {name: value / side_by_side["speedup"] for name, value in speedup.items()},
+        "speedup_of_ceiling": of_ceiling,
         "goals": {
             "speedup_at_least": SPEEDUP_GOAL,
             "overhead_below": OVERHEAD_GOAL,
             "objects_at_least": GOAL_OBJECTS,
             "met_by": goals,
             "met": goals.get("service_next_job"),
+            "against_ceiling": None
+            if of_ceiling is None
+            else _against_ceiling(of_ceiling, throughput, n_objects),
         },
         "api_latency": latency,
+    }
+
+
+def _against_ceiling(
+    of_ceiling: dict[str, float], throughput: dict[str, Any], n_objects: int
+) -> dict[str, Any]:
+    """The goal with its speedup judged against the machine's ceiling: at least
+    ``CEILING_SHARE_GOAL`` of what two plain processes reach, the overhead as written."""
+    met_by = {
+        name: of_ceiling[name] >= CEILING_SHARE_GOAL
+        and runs["2"]["overhead_share"] < OVERHEAD_GOAL
+        and n_objects >= GOAL_OBJECTS
+        for name, runs in throughput.items()
+    }
+    return {
+        "speedup_of_ceiling_at_least": CEILING_SHARE_GOAL,
+        "met_by": met_by,
+        "met": met_by.get("service_next_job"),
     }
 
 
