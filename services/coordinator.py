@@ -8,6 +8,7 @@ skipped, so re-running the same command resumes an interrupted job).
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 import time
@@ -127,7 +128,7 @@ def shard_plan(entries: list[CorpusEntry], shard_size: int) -> list[tuple[str, l
     plan, start = [], 0
     while start < len(entries):
         left = len(entries) - start
-        size = min(shard_size, -(-left // TAPER_WORKERS))
+        size = min(shard_size, math.ceil(left / TAPER_WORKERS))
         plan.append((f"shard-{len(plan):05d}", entries[start : start + size]))
         start += size
     return plan

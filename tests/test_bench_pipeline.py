@@ -161,11 +161,12 @@ def test_a_process_of_the_machine_ceiling_that_dies_is_reported_at_once(tmp_path
 
 
 def test_the_goal_against_the_machine_ceiling_needs_both_parts_and_enough_objects():
-    from gmd.services.bench.service import _against_ceiling
+    from gmd.services.bench.service import CEILING_SHARE_GOAL, _met_by
 
     def judged(of_ceiling, overhead, objects=60):
         throughput = {"service_next_job": {"2": {"overhead_share": overhead}}}
-        return _against_ceiling({"service_next_job": of_ceiling}, throughput, objects)["met"]
+        fast_enough = {"service_next_job": of_ceiling >= CEILING_SHARE_GOAL}
+        return _met_by(fast_enough, throughput, objects)["service_next_job"]
 
     assert judged(0.95, 0.04)
     assert judged(0.90, 0.0499)  # at the bound of 1.8x of an ideal 2x

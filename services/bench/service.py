@@ -161,17 +161,24 @@ def bench_service(
         name: runs["2"]["objects_per_minute"] / runs["1"]["objects_per_minute"]
         for name, runs in throughput.items()
     }
-    goals = {
-        name: speedup[name] >= SPEEDUP_GOAL
-        and runs["2"]["overhead_share"] < OVERHEAD_GOAL
-        and n_objects >= GOAL_OBJECTS
-        for name, runs in throughput.items()
-    }
+    goals = _met_by(
+        {name: value >= SPEEDUP_GOAL for name, value in speedup.items()}, throughput, n_objects
+    )
     side_by_side = pooled_ceiling(ceiling) if ceiling else None
     of_ceiling = (
         None
         if side_by_side is None
         else {name: value / side_by_side["speedup"] for name, value in speedup.items()}
+    )
+    # The closest real form of the goal where the machine allows less than 2x.
+    against_ceiling = (
+        None
+        if of_ceiling is None
+        else _met_by(
+            {name: value >= CEILING_SHARE_GOAL for name, value in of_ceiling.items()},
+            throughput,
+            n_objects,
+        )
     )
     return {
         "benchmark": "service",
@@ -192,28 +199,27 @@ def bench_service(
             "met_by": goals,
             "met": goals.get("service_next_job"),
             "against_ceiling": None
-            if of_ceiling is None
-            else _against_ceiling(of_ceiling, throughput, n_objects),
+            if against_ceiling is None
+            else {
+                "speedup_of_ceiling_at_least": CEILING_SHARE_GOAL,
+                "met_by": against_ceiling,
+                "met": against_ceiling.get("service_next_job"),
+            },
         },
         "api_latency": latency,
     }
 
 
-def _against_ceiling(
-    of_ceiling: dict[str, float], throughput: dict[str, Any], n_objects: int
-) -> dict[str, Any]:
-    """The goal with its speedup judged against the machine's ceiling: at least
-    ``CEILING_SHARE_GOAL`` of what two plain processes reach, the overhead as written."""
-    met_by = {
-        name: of_ceiling[name] >= CEILING_SHARE_GOAL
+def _met_by(
+    fast_enough: dict[str, bool], throughput: dict[str, Any], n_objects: int
+) -> dict[str, bool]:
+    """Whether each mode met the goal: its speedup ``fast_enough``, its 2-worker job under
+    ``OVERHEAD_GOAL`` of worker time outside objects, and at least ``GOAL_OBJECTS`` objects."""
+    return {
+        name: fast_enough[name]
         and runs["2"]["overhead_share"] < OVERHEAD_GOAL
         and n_objects >= GOAL_OBJECTS
         for name, runs in throughput.items()
-    }
-    return {
-        "speedup_of_ceiling_at_least": CEILING_SHARE_GOAL,
-        "met_by": met_by,
-        "met": met_by.get("service_next_job"),
     }
 
 
