@@ -21,6 +21,7 @@ from pathlib import Path
 from gmd.evaluator.decision import DEFAULT_FILL_IN_BUDGET
 from gmd.services import evaluator_cli
 from gmd.services.bench import commands as bench_commands
+from gmd.services.raytasks import result_stream
 from gmd.services.settings import Settings, load_settings
 
 DEFAULT_OUT = "gmd-dataset"
@@ -209,18 +210,19 @@ def _cmd_coordinator(args) -> int:
     # As compose and KubeRay start it: the cluster from RAY_ADDRESS unless --address says.
     address = args.address or settings.ray_address
     store = _store(settings, args.db)
-    ran = serve_jobs(
-        store,
-        name,
-        args.workers,
-        address,
-        cache_dir,
-        args.poll,
-        args.once,
-        data_root=settings.data_root.resolve(),
-        lease_seconds=settings.coordinator_lease_seconds,
-    )
-    print(json.dumps({"coordinator": name, "jobs_run": ran}))
+    with result_stream() as result:
+        ran = serve_jobs(
+            store,
+            name,
+            args.workers,
+            address,
+            cache_dir,
+            args.poll,
+            args.once,
+            data_root=settings.data_root.resolve(),
+            lease_seconds=settings.coordinator_lease_seconds,
+        )
+        print(json.dumps({"coordinator": name, "jobs_run": ran}), file=result)
     return 0
 
 
@@ -298,6 +300,12 @@ def _groups_from_args(args) -> tuple[str, ...]:
 
 
 def _cmd_run(args) -> int:
+    with result_stream() as result:
+        return _annotate(args, result)
+
+
+def _annotate(args, result) -> int:
+    """``gmd run``: the job, then its summary as JSON on ``result``."""
     from tqdm import tqdm
 
     from gmd.services.coordinator import run_job
@@ -350,7 +358,7 @@ def _cmd_run(args) -> int:
         summary["preview"] = None  # nothing was annotated, so nothing to draw
     for error in progress.errors:
         print(f"failed: {error['object_id']}: {error['error']}", file=sys.stderr)
-    print(json.dumps(summary, indent=2))
+    print(json.dumps(summary, indent=2), file=result)
     return 1 if progress.shards_failed else 0
 
 

@@ -125,6 +125,7 @@ def _training_options(parser) -> None:
 def _cmd_reference(args) -> int:
     from gmd.evaluator.decision import PROVISIONAL
     from gmd.services.cli import corpus_spec
+    from gmd.services.raytasks import result_stream
     from gmd.services.reference_set import build_reference
     from gmd.services.settings import load_settings
     from gmd.workers.corpus import open_corpus
@@ -146,10 +147,11 @@ def _cmd_reference(args) -> int:
         print(f"{result['object_id']}: {state} {result.get('error') or ''}", file=sys.stderr)
 
     judge = JudgeParams(attempts=args.attempts)
-    summary = build_reference(
-        entries, args.out, params, args.pool, args.workers, args.address, cache_dir, show, judge
-    )
-    print(json.dumps(summary, indent=2))
+    with result_stream() as result:  # its objects run on a Ray in this process
+        summary = build_reference(
+            entries, args.out, params, args.pool, args.workers, args.address, cache_dir, show, judge
+        )
+        print(json.dumps(summary, indent=2), file=result)
     return 0
 
 

@@ -8,8 +8,10 @@ that runs past its timeout is cancelled and reported, so one object cannot stall
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
+import sys
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
@@ -23,6 +25,17 @@ LOCAL_OBJECT_STORE_BYTES = 256 * 1024 * 1024
 # Joining a cluster: a loaded head can fail to start the Ray client's server for a new
 # driver ("Initialization failure from server"); the next try usually finds it ready.
 CONNECT_ATTEMPTS, CONNECT_BACKOFF_SECONDS = 4, 5.0
+
+
+@contextlib.contextmanager
+def result_stream():
+    """The real stdout, for the command's JSON result, while everything else printed meanwhile
+    goes to stderr. Ray's driver prints its cluster's error messages (a worker that died and
+    whose task was retried, say) to stdout whatever ``log_to_driver`` says, and a caller that
+    parses the result would read them first."""
+    result = sys.stdout
+    with contextlib.redirect_stdout(sys.stderr):
+        yield result
 
 
 def with_retries(

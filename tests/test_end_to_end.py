@@ -1,6 +1,8 @@
 import json
+import os
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pyarrow as pa
@@ -142,6 +144,25 @@ def test_provisional_labels_need_force_closure_and_a_successful_trial(
     assert no_closure.column("sim_success").null_count == no_closure.num_rows
     assert grasps.column("epsilon_quality").null_count == grasps.num_rows
     assert json.loads((out / "manifest.json").read_text())["evaluator"] == {"id": "provisional"}
+
+
+def test_the_summary_is_alone_on_stdout_when_ray_reports_a_dead_worker(
+    ray_session, tmp_path, capsys
+):
+    # Ray prints "A worker died ..." to the driver's stdout; a script parsing gmd run's
+    # summary would read it first (it broke this file's JSON parsing once, in CI).
+    @ray_session.remote(num_cpus=0, max_retries=0)
+    def dies():
+        time.sleep(1.0)
+        os._exit(1)
+
+    doomed = dies.remote()
+    job = ["--demo", "--limit", "2", "--out", str(tmp_path / "out"), *QUICK]
+    code, summary, err = _run(capsys, *job, "--evaluator", "provisional")
+    assert code == 0 and summary["objects"] == 2  # stdout parsed as the summary alone
+    assert "A worker died" in err
+    with pytest.raises(ray_session.exceptions.WorkerCrashedError):
+        ray_session.get(doomed)
 
 
 def test_a_broken_mesh_fails_alone(ray_session, tmp_path, capsys):

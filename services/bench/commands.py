@@ -383,6 +383,7 @@ def _quality(args) -> int:
             "https://download.pytorch.org/whl/cpu)"
         )
     from gmd.services.bench.quality import QualityParams, bench_quality, format_table
+    from gmd.services.raytasks import result_stream
     from gmd.services.settings import load_settings
 
     params = QualityParams.quick() if args.quick else QualityParams()
@@ -416,8 +417,9 @@ def _quality(args) -> int:
         print(f"[quality] {message}", file=sys.stderr, flush=True)
 
     cache_dir = args.cache_dir or str(load_settings().cache_dir)
-    report = bench_quality(params, args.out, args.workers, cache_dir, log)
-    print(json.dumps(report, indent=2) if args.json else format_table(report))
+    with result_stream() as result:  # its jobs run on a Ray in this process
+        report = bench_quality(params, args.out, args.workers, cache_dir, log)
+        print(json.dumps(report, indent=2) if args.json else format_table(report), file=result)
     print(
         f"report: {Path(args.out) / 'quality.json'}, plot: {Path(args.out) / 'quality.png'}",
         file=sys.stderr,
