@@ -161,18 +161,18 @@ def test_a_process_of_the_machine_ceiling_that_dies_is_reported_at_once(tmp_path
 
 
 def test_the_goal_against_the_machine_ceiling_needs_both_parts_and_enough_objects():
-    from gmd.services.bench.service import CEILING_SHARE_GOAL, _met_by
+    from gmd.services.bench.service import CEILING_SHARE_GOAL, judged
 
-    def judged(of_ceiling, overhead, objects=60):
+    def met(of_ceiling, overhead, objects=60):
         throughput = {"service_next_job": {"2": {"overhead_share": overhead}}}
-        fast_enough = {"service_next_job": of_ceiling >= CEILING_SHARE_GOAL}
-        return _met_by(fast_enough, throughput, objects)["service_next_job"]
+        shares = {"service_next_job": of_ceiling}
+        return judged(shares, CEILING_SHARE_GOAL, throughput, objects)["met"]
 
-    assert judged(0.95, 0.04)
-    assert judged(0.90, 0.0499)  # at the bound of 1.8x of an ideal 2x
-    assert not judged(0.89, 0.04)  # too little of what the machine allows
-    assert not judged(0.99, 0.05)  # the overhead as written: under 5 %
-    assert not judged(0.99, 0.01, objects=19)
+    assert met(0.95, 0.04)
+    assert met(0.90, 0.0499)  # at the bound of 1.8x of an ideal 2x
+    assert not met(0.89, 0.04)  # too little of what the machine allows
+    assert not met(0.99, 0.05)  # the overhead as written: under 5 %
+    assert not met(0.99, 0.01, objects=19)
 
 
 def test_the_machine_ceiling_pools_its_measurements_by_their_medians():

@@ -161,24 +161,11 @@ def bench_service(
         name: runs["2"]["objects_per_minute"] / runs["1"]["objects_per_minute"]
         for name, runs in throughput.items()
     }
-    goals = _met_by(
-        {name: value >= SPEEDUP_GOAL for name, value in speedup.items()}, throughput, n_objects
-    )
     side_by_side = pooled_ceiling(ceiling) if ceiling else None
     of_ceiling = (
         None
         if side_by_side is None
         else {name: value / side_by_side["speedup"] for name, value in speedup.items()}
-    )
-    # The closest real form of the goal where the machine allows less than 2x.
-    against_ceiling = (
-        None
-        if of_ceiling is None
-        else _met_by(
-            {name: value >= CEILING_SHARE_GOAL for name, value in of_ceiling.items()},
-            throughput,
-            n_objects,
-        )
     )
     return {
         "benchmark": "service",
@@ -196,31 +183,32 @@ def bench_service(
             "speedup_at_least": SPEEDUP_GOAL,
             "overhead_below": OVERHEAD_GOAL,
             "objects_at_least": GOAL_OBJECTS,
-            "met_by": goals,
-            "met": goals.get("service_next_job"),
+            **judged(speedup, SPEEDUP_GOAL, throughput, n_objects),
+            # The closest real form of the goal where the machine allows less than 2x.
             "against_ceiling": None
-            if against_ceiling is None
+            if of_ceiling is None
             else {
                 "speedup_of_ceiling_at_least": CEILING_SHARE_GOAL,
-                "met_by": against_ceiling,
-                "met": against_ceiling.get("service_next_job"),
+                **judged(of_ceiling, CEILING_SHARE_GOAL, throughput, n_objects),
             },
         },
         "api_latency": latency,
     }
 
 
-def _met_by(
-    fast_enough: dict[str, bool], throughput: dict[str, Any], n_objects: int
-) -> dict[str, bool]:
-    """Whether each mode met the goal: its speedup ``fast_enough``, its 2-worker job under
-    ``OVERHEAD_GOAL`` of worker time outside objects, and at least ``GOAL_OBJECTS`` objects."""
-    return {
-        name: fast_enough[name]
+def judged(
+    speedups: dict[str, float], at_least: float, throughput: dict[str, Any], n_objects: int
+) -> dict[str, Any]:
+    """The goal per mode (``met_by``) and for the service's next job (``met``): its speedup
+    (or share of the ceiling) ``at_least``, its 2-worker job under ``OVERHEAD_GOAL`` of worker
+    time outside objects, and at least ``GOAL_OBJECTS`` objects."""
+    met_by = {
+        name: speedups[name] >= at_least
         and runs["2"]["overhead_share"] < OVERHEAD_GOAL
         and n_objects >= GOAL_OBJECTS
         for name, runs in throughput.items()
     }
+    return {"met_by": met_by, "met": met_by.get("service_next_job")}
 
 
 def warm_cache(entries: list[CorpusEntry], cache: Path) -> None:
@@ -292,12 +280,13 @@ def pooled_ceiling(ceilings: list[dict[str, Any]]) -> dict[str, Any]:
     def median(runs: list[dict[str, float]], key: str) -> float:
         return statistics.median(run[key] for run in runs)
 
+    alone_seconds, side_by_side_seconds = median(alone, "wall_seconds"), median(two, "wall_seconds")
     return {
         "objects": ceilings[0]["objects"],
-        "alone_seconds": median(alone, "wall_seconds"),
-        "side_by_side_seconds": median(two, "wall_seconds"),
+        "alone_seconds": alone_seconds,
+        "side_by_side_seconds": side_by_side_seconds,
         "cpu_growth": median(two, "cpu_seconds") / median(alone, "cpu_seconds") - 1,
-        "speedup": 2 * median(alone, "wall_seconds") / median(two, "wall_seconds"),
+        "speedup": 2 * alone_seconds / side_by_side_seconds,
         "measurements": ceilings,
     }
 
