@@ -20,9 +20,9 @@ from gmd.schema.metrics import METRIC_GROUPS, METRIC_NAMES
 COARSE, FINE, PROVISIONAL = "coarse", "fine", "provisional"
 # Passed the coarse tree but left out of the job's fill-in budget: no label, never kept.
 UNLABELLED = "unlabelled"
-# Coarse positives a job fills in per object by default: at the paper's density about this
-# many fit 10 CPU-seconds an object (`gmd bench pipeline`, BENCHMARKS.md issue 19).
-DEFAULT_FILL_IN_BUDGET = 24
+# The shipped evaluator's name; "provisional" names the rule used without an evaluator
+# (``gmd.evaluator.registry`` resolves both and the installed ones).
+DEFAULT_EVALUATOR = "default"
 
 
 @runtime_checkable

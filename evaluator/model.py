@@ -21,9 +21,6 @@ from __future__ import annotations
 import datetime
 import hashlib
 import json
-import os
-import shutil
-import tempfile
 import zipfile
 from collections import Counter
 from collections.abc import Callable
@@ -46,7 +43,7 @@ from gmd.evaluator.decision import (
 from gmd.evaluator.fine import FineModel
 from gmd.evaluator.lazy import walk
 from gmd.evaluator.tree import LEAF, CostSensitiveTreeClassifier
-from gmd.schema.files import sha256_file
+from gmd.schema.files import sha256_file, staged
 from gmd.schema.metrics import GROUP_SPECS, METRIC_NAMES, METRIC_TO_GROUP
 
 FORMAT_VERSION = 2  # 2: svm_types, the exact types of the SVM file
@@ -319,14 +316,16 @@ class Evaluator(ClassifierMixin, BaseEstimator):
     # -- persistence -----------------------------------------------------------------------
 
     def save(self, directory: str | Path, evaluator_id: str | None = None) -> Path:
-        """Write the evaluator directory atomically (a temporary sibling, then a rename)."""
+        """Write the evaluator directory atomically (``staged``: a sibling, then a rename).
+
+        ``directory`` must not exist, or be empty.
+        """
         check_is_fitted(self, "tree_")
         directory = Path(directory)
         if directory.exists() and any(directory.iterdir()):
             raise FileExistsError(f"{directory} exists and is not empty")
-        directory.parent.mkdir(parents=True, exist_ok=True)
-        work = Path(tempfile.mkdtemp(dir=directory.parent, prefix=f".{directory.name}-"))
-        try:
+        # 0755 whatever the umask: an evaluator is for everyone.
+        with staged(directory, mode=0o755) as work:
             tree = self.tree_
             arrays = {k: tree.tree_[k] for k in TREE_ARRAYS}
             np.savez(
@@ -364,13 +363,6 @@ class Evaluator(ClassifierMixin, BaseEstimator):
             }
             manifest["content_hash"] = _content_hash(manifest)
             (work / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
-            if directory.exists():
-                directory.rmdir()
-            work.chmod(0o755)  # mkdtemp makes it private; an evaluator is for everyone
-            os.replace(work, directory)
-        except BaseException:
-            shutil.rmtree(work, ignore_errors=True)
-            raise
         self.evaluator_id_, self.content_hash_ = manifest["evaluator_id"], manifest["content_hash"]
         return directory
 

@@ -9,6 +9,7 @@ failed trial: "fine"), so balancing can draw half of each.
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Callable
 
 import numpy as np
 
@@ -51,12 +52,22 @@ class ProvisionalRule:
     friction : float, the gripper's friction coefficient
     """
 
-    evaluator_id = PROVISIONAL
+    evaluator_id_ = PROVISIONAL
+    content_hash_ = ""
 
     def __init__(self, friction: float = 0.8):
         self.friction = friction
 
-    def decide(self, metrics: MetricSource | np.ndarray) -> Decision:
+    def decide(
+        self,
+        metrics: MetricSource | np.ndarray,
+        fill_in: Callable[[np.ndarray], np.ndarray] | None = None,
+        sequential: bool = True,
+    ) -> Decision:
+        """Label every candidate of ``metrics``, asking for the trial only where a grasp is
+        in force closure. ``fill_in`` and ``sequential`` are the evaluator's: the rule has
+        no coarse stage whose positives a budget could pick among and no noisy trials, so
+        it labels every grasp and ignores them."""
         source = as_source(metrics)
         n = len(source)
         everyone = np.arange(n)

@@ -11,13 +11,12 @@ import hashlib
 import json
 import os
 import re
-import shutil
-import uuid
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from gmd.schema.files import staged
 from gmd.schema.grasps import PlanarGrasps
 from gmd.schema.preview import depth_to_gray
 from gmd.schema.reader import open_dataset
@@ -271,21 +270,12 @@ def export_dataset(
     out = Path(out)
     _empty_output(out)
     dataset = open_dataset(dataset_url, storage_options)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    # Not tempfile.mkdtemp: its 0700 mode would stay on OUT after the rename.
-    temp = out.parent / f".{out.name}.tmp-{uuid.uuid4().hex[:12]}"
-    temp.mkdir()
-    try:
+    # The check above fails early, before the work; the rename refuses an OUT that someone
+    # has written to meanwhile.
+    with staged(out) as temp:
         summary = _export(dataset, fmt, temp, canvas, mask_height, skip_empty, progress)
         summary["out"] = str(out)
         (temp / "export.json").write_text(json.dumps(summary, indent=2) + "\n")
-        _empty_output(out)  # someone may have written there meanwhile
-        if out.exists():
-            out.rmdir()
-        os.rename(temp, out)
-    except BaseException:
-        shutil.rmtree(temp, ignore_errors=True)
-        raise
     return summary
 
 

@@ -11,6 +11,7 @@ tables through unchanged.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -158,9 +159,42 @@ def grasp_table(columns: Mapping[str, np.ndarray]) -> pa.Table:
     return pa.Table.from_arrays(arrays, schema=GRASPS_SCHEMA)
 
 
-def object_table(rows: Sequence[Mapping[str, Any]]) -> pa.Table:
+@dataclass(frozen=True)
+class ObjectRecord:
+    """What became of one object: its row of objects.parquet (``OBJECTS_SCHEMA``, whose
+    field metadata gives each one's unit and meaning). None is null: a failed object has
+    only its id, source, status, error and times."""
+
+    object_id: str
+    source: str
+    content_hash: str | None = None
+    scale: float | None = None
+    pose: list[float] | None = None
+    mass: float | None = None
+    status: str = "ok"
+    error: str | None = None
+    n_candidates: int | None = None
+    n_unique: int | None = None
+    n_positive: int | None = None
+    n_negative: int | None = None
+    n_filled_in: int | None = None
+    n_unlabelled: int | None = None
+    n_trials: int | None = None
+    n_invalid_trials: int | None = None
+    invalid_reasons: str | None = None
+    n_width_corrected: int | None = None
+    seconds: float | None = None
+    cpu_seconds: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.status not in OBJECT_STATUSES:
+            raise ValueError(f"an object's status is one of {OBJECT_STATUSES}, not {self.status!r}")
+
+
+def object_table(rows: Sequence[ObjectRecord | Mapping[str, Any]]) -> pa.Table:
     """objects.parquet rows in ``OBJECTS_SCHEMA``, one per object; absent keys are null."""
+    mappings = [asdict(row) if isinstance(row, ObjectRecord) else row for row in rows]
     return pa.Table.from_pylist(
-        [{name: row.get(name) for name in OBJECTS_SCHEMA.names} for row in rows],
+        [{name: row.get(name) for name in OBJECTS_SCHEMA.names} for row in mappings],
         schema=OBJECTS_SCHEMA,
     )

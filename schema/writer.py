@@ -23,10 +23,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from gmd.schema.files import (
+    STAGING_PREFIX,
     atomic_write_json,
     file_checksums,
-    fsync_directory,
     fsync_tree,
+    remove_aside,
+    rename_into_place,
     sha256_file,
     sha256_tree,
     tree_digest,
@@ -35,7 +37,9 @@ from gmd.schema.tables import GRASPS_SCHEMA, OBJECTS_SCHEMA, SCHEMA_VERSION
 
 MANIFEST = "manifest.json"
 SHARDS = "shards"
-TEMP_PREFIX = ".tmp-"
+# One prefix for this module's temporary shards and what rename_into_place and remove_aside
+# set aside, so remove_stale_temps clears the leftovers of both.
+TEMP_PREFIX = STAGING_PREFIX
 
 
 SHARD_FILES = ("images.zarr", "grasps.parquet", "objects.parquet")
@@ -312,11 +316,11 @@ def commit_shard(
         if shard_id in manifest["shards"]:
             shutil.rmtree(temp_dir, ignore_errors=True)
             return False
-        if final.exists():
-            shutil.rmtree(final)
         files = file_checksums(temp_dir)
-        os.rename(temp_dir, final)
-        fsync_directory(final.parent)
+        # The manifest does not list what is under the final name: a remnant, replaced.
+        # sync=False: ShardWriter.finish made the files durable, and a second pass over them
+        # here would hold every other committer's lock.
+        rename_into_place(temp_dir, final, existing="replace", sync=False)
         manifest["shards"][shard_id] = {
             **counts,
             "sha256": shard_checksums(final, files),
@@ -376,12 +380,8 @@ def withdraw_shard(root: str | os.PathLike, shard_id: str) -> dict[str, Any] | N
         if entry is None:
             return None
         atomic_write_json(root / MANIFEST, manifest, sort_keys=True)
-        final = root / SHARDS / shard_id
-        if final.exists():
-            # A temporary name first, so a crash here leaves what remove_stale_temps clears.
-            doomed = final.with_name(f"{TEMP_PREFIX}withdrawn-{shard_id}-{uuid.uuid4().hex[:8]}")
-            os.rename(final, doomed)
-            shutil.rmtree(doomed, ignore_errors=True)
+        # A crash mid-way leaves what remove_stale_temps clears, not a part of the shard.
+        remove_aside(root / SHARDS / shard_id)
     return entry
 
 

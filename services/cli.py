@@ -18,9 +18,9 @@ import socket
 import sys
 from pathlib import Path
 
-from gmd.evaluator.decision import DEFAULT_FILL_IN_BUDGET
 from gmd.services import evaluator_cli
 from gmd.services.bench import commands as bench_commands
+from gmd.services.job_options import add_job_options, spec_from_args
 from gmd.services.raytasks import result_stream
 from gmd.services.settings import Settings, load_settings
 
@@ -51,47 +51,9 @@ def _run_parser(commands) -> None:
 
 
 def _add_job_options(parser) -> None:
-    """What determines a job's output, shared by ``gmd run`` and ``gmd submit``."""
-    parser.add_argument(
-        "--shard-size",
-        type=int,
-        default=4,
-        help="objects per shard, at most: the job ends in smaller ones (default 4)",
-    )
-    parser.add_argument("--limit", type=int, default=None, help="only the first N objects")
-    parser.add_argument("--grid-step", type=float, default=0.005, help="m between centres (0.005)")
-    parser.add_argument("--angles", type=int, default=20, help="angles in [-pi/2, pi/2) (20)")
-    parser.add_argument("--views", type=int, default=5, help="depth images per object (5)")
-    parser.add_argument("--image-size", type=int, default=600, help="image side in pixels (600)")
-    parser.add_argument("--target-size", type=float, default=0.12, help="object size in m (0.12)")
-    parser.add_argument("--gripper", default="default", help="gripper preset: default, franka")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument(
-        "--evaluator",
-        default="default",
-        help="evaluator directory, 'default' (the shipped one) or 'provisional' (force "
-        "closure and simulated success, no evaluator)",
-    )
-    parser.add_argument(
-        "--fill-in-budget",
-        type=int,
-        default=DEFAULT_FILL_IN_BUDGET,
-        metavar="N",
-        help="coarse positives per object labelled fully, spread over position and angle; "
-        f"the rest are not kept; 0 for all ({DEFAULT_FILL_IN_BUDGET})",
-    )
-    parser.add_argument(
-        "--exhaustive",
-        action="store_true",
-        help="compute all 36 metrics for every candidate and keep every candidate",
-    )
-    parser.add_argument(
-        "--metrics",
-        default=None,
-        metavar="GROUPS",
-        help="compute only these groups for every candidate and keep every candidate: "
-        "'priori', 'posteriori', 'all' or group names, comma-separated",
-    )
+    """What determines a job's output, shared by ``gmd run`` and ``gmd submit``: every
+    option of the job spec."""
+    add_job_options(parser)
 
 
 def _queue_parsers(commands) -> None:
@@ -186,11 +148,12 @@ def _store(settings: Settings, url: str | None):
 def _cmd_submit(args) -> int:
     from gmd.services.coordinator import submit_job
     from gmd.workers.corpus import locate_corpus
+    from gmd.workers.params import JobParams
 
     settings = load_settings()
     corpus = locate_corpus(corpus_spec(args))  # "demo", or an absolute path: the operator's
-    params = _params_from_args(args)
-    job_id = submit_job(_store(settings, args.db), corpus, args.out, params, args.limit)
+    params = JobParams(spec_from_args(args))
+    job_id = submit_job(_store(settings, args.db), corpus, args.out, params)
     print(json.dumps({"job_id": job_id, "state": "queued"}))
     return 0
 
@@ -266,39 +229,6 @@ def _preview_parser(commands) -> None:
     preview.set_defaults(handler=_cmd_preview)
 
 
-def _params_from_args(args):
-    from gmd.workers.pipeline import JobParams
-
-    return JobParams.from_options(
-        gripper=args.gripper,
-        grid_step=args.grid_step,
-        angles=args.angles,
-        views=args.views,
-        image_size=args.image_size,
-        target_size=args.target_size,
-        seed=args.seed,
-        shard_size=args.shard_size,
-        groups=_groups_from_args(args),
-        evaluator=args.evaluator,
-        fill_in_budget=args.fill_in_budget,
-    )
-
-
-def _groups_from_args(args) -> tuple[str, ...]:
-    from gmd.schema.metrics import resolve_groups
-
-    if args.exhaustive and args.metrics:
-        raise ValueError("--exhaustive computes every group; --metrics picks some: use one")
-    if args.exhaustive:
-        return resolve_groups("all")
-    if args.metrics is not None:
-        groups = resolve_groups(args.metrics)
-        if not groups:
-            raise ValueError("--metrics names no group")
-        return groups
-    return ()
-
-
 def _cmd_run(args) -> int:
     with result_stream() as result:
         return _annotate(args, result)
@@ -310,11 +240,12 @@ def _annotate(args, result) -> int:
 
     from gmd.services.coordinator import run_job
     from gmd.workers.corpus import open_corpus
+    from gmd.workers.params import JobParams
 
-    entries = open_corpus(corpus_spec(args), limit=args.limit)
+    params = JobParams(spec_from_args(args))
+    entries = open_corpus(corpus_spec(args), limit=params.spec.limit)
     if not entries:
         raise ValueError("--limit leaves no objects to annotate")
-    params = _params_from_args(args)
     bar = tqdm(total=len(entries), unit="obj", disable=args.no_progress, dynamic_ncols=True)
 
     def show(progress) -> None:
@@ -357,7 +288,7 @@ def _annotate(args, result) -> int:
     except LookupError:
         summary["preview"] = None  # nothing was annotated, so nothing to draw
     for error in progress.errors:
-        print(f"failed: {error['object_id']}: {error['error']}", file=sys.stderr)
+        print(f"failed: {error.object_id}: {error.error}", file=sys.stderr)
     print(json.dumps(summary, indent=2), file=result)
     return 1 if progress.shards_failed else 0
 

@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from gmd.evaluator.decision import PROVISIONAL
-from gmd.evaluator.model import Evaluator
+from gmd.evaluator.registry import Decider, evaluator_record, load_evaluator
+from gmd.schema.shards import ObjectOutcome, ShardCounts, ShardSummary
 from gmd.schema.writer import commit_shard, create_dataset, read_manifest, remove_stale_temps
 from gmd.services.raytasks import (
     BoundedTasks,
@@ -29,7 +29,8 @@ from gmd.services.raytasks import (
 )
 from gmd.services.store import JobStore
 from gmd.workers.corpus import CorpusEntry, open_corpus
-from gmd.workers.pipeline import JobParams, evaluator_path, process_shard
+from gmd.workers.params import JobParams
+from gmd.workers.pipeline import process_shard
 
 # Workers are recycled after about this many objects, a guard: PyBullet and GL contexts are
 # known to leak, though `gmd bench soak` measures 0.44 MB per 100 objects today. Counted in
@@ -65,7 +66,7 @@ class JobProgress:
     shards_skipped: int = 0
     shards_failed: list[dict[str, str]] = field(default_factory=list)
     started: float = field(default_factory=time.monotonic)
-    errors: list[dict[str, Any]] = field(default_factory=list)
+    errors: list[ObjectOutcome] = field(default_factory=list)
     cancelled: bool = False
     lost_lease: bool = False  # another coordinator holds the job now
     # Where the job's time went besides objects: starting or joining Ray, and the shard
@@ -73,13 +74,13 @@ class JobProgress:
     ray_seconds: float = 0.0
     task_seconds: float = 0.0
 
-    def add(self, counts: dict[str, int]) -> None:
+    def add(self, counts: ShardCounts) -> None:
         """Count a finished shard, from its summary or its manifest entry."""
-        self.done += counts["objects"]
-        self.failed += counts["failed"]
-        self.grasps += counts["grasps"]
-        self.positives += counts["positives"]
-        self.images += counts["images"]
+        self.done += counts.objects
+        self.failed += counts.failed
+        self.grasps += counts.grasps
+        self.positives += counts.positives
+        self.images += counts.images
 
     @property
     def elapsed(self) -> float:
@@ -106,17 +107,17 @@ def _shard_task(
     params: JobParams,
     out: str,
     cache_dir: str | None,
-    evaluator_box: tuple[Any],
-) -> dict[str, Any]:
+    decider_box: tuple[Any],
+) -> ShardSummary:
     """``process_shard`` as a Ray task, with the job's evaluator behind a boxed ref."""
-    evaluator = fetch_once(evaluator_box[0])
-    return process_shard(shard_id, members, params, out, cache_dir, evaluator=evaluator)
+    decider = fetch_once(decider_box[0])
+    return process_shard(shard_id, members, params, out, cache_dir, decider)
 
 
 def task_timeout(params: JobParams) -> float:
     """Seconds a shard task may take from its submission: each of its objects' limit, twice
     (it may first wait for a CPU behind the tasks in flight), and a minute to write."""
-    return 2 * params.shard_size * params.limits.object_seconds + 60.0
+    return 2 * params.spec.shard_size * params.limits.object_seconds + 60.0
 
 
 def shard_plan(entries: list[CorpusEntry], shard_size: int) -> list[tuple[str, list[CorpusEntry]]]:
@@ -134,27 +135,12 @@ def shard_plan(entries: list[CorpusEntry], shard_size: int) -> list[tuple[str, l
     return plan
 
 
-def describe_evaluator(name: str, registry: Path | None = None) -> dict[str, Any]:
-    """Name, id and content hash of the evaluator a job labels with, verified by loading it
-    (no path: the record goes into datasets that others read)."""
-    return job_evaluator(name, registry)[0]
-
-
-def job_evaluator(
-    name: str, registry: Path | None = None
-) -> tuple[dict[str, Any], Evaluator | None]:
-    """The evaluator a job labels with: its record (``describe_evaluator``) and the
-    evaluator itself, loaded and verified (None for the provisional rule)."""
-    if name == PROVISIONAL:
-        return {"id": PROVISIONAL}, None
-    # Loaded afresh, not from the process's cache: the files may have changed since.
-    evaluator = Evaluator.load(evaluator_path(name, registry))
-    record = {
-        "name": name if registry is not None else Path(name).name,
-        "id": evaluator.evaluator_id_,
-        "content_hash": evaluator.content_hash_,
-    }
-    return record, evaluator
+def job_evaluator(params: JobParams, registry: Path | None = None) -> tuple[dict, Decider]:
+    """The evaluator a job labels with, loaded afresh and verified, and what the dataset
+    records of it (``gmd.evaluator.registry``)."""
+    name = params.spec.evaluator
+    decider = load_evaluator(name, registry, params.gripper.friction)
+    return evaluator_record(name, decider, registry), decider
 
 
 def run_job(
@@ -167,14 +153,15 @@ def run_job(
     on_progress: Callable[[JobProgress], None] | None = None,
     store: JobStore | None = None,
     job_id: str | None = None,
-    evaluators: Path | None = None,
+    registry: Path | None = None,
     still_ours: Callable[[], bool] | None = None,
 ) -> JobProgress:
     """Annotate ``entries`` into the dataset at ``out`` and return the final progress.
 
     With a ``store`` the job's shards, objects and events are recorded there as well, and a
     cancel requested through the store stops the job (in-flight tasks are cancelled; what
-    was committed stays). ``evaluators`` is the registry the job's evaluator is named in.
+    was committed stays). ``registry`` is where the job's evaluator is installed
+    (``gmd.evaluator.registry``).
     A shard task that runs longer than its objects' time limits allow is cancelled and its
     shard failed with the reason. ``still_ours`` (the coordinator's lease) is asked before
     each commit; when it says no, the job stops and another coordinator finishes it.
@@ -182,7 +169,7 @@ def run_job(
     import ray
 
     out = Path(out).resolve()
-    evaluator, loaded_evaluator = job_evaluator(params.evaluator, evaluators)
+    evaluator, decider = job_evaluator(params, registry)
     job = {
         "params": params.to_dict(),
         "objects": [e.object_id for e in entries],
@@ -193,19 +180,19 @@ def run_job(
     create_dataset(out, job=job, gripper=params.gripper.to_dict(), evaluator=evaluator)
     remove_stale_temps(out)
     committed = read_manifest(out)["shards"]
-    plan = shard_plan(entries, params.shard_size)
+    plan = shard_plan(entries, params.spec.shard_size)
     progress = JobProgress(total_objects=len(entries))
     for shard_id, _ in plan:
         if shard_id in committed:
             progress.shards_skipped += 1
-            progress.add(committed[shard_id])
+            progress.add(ShardCounts.from_dict(committed[shard_id]))
     if store is not None:
         store.plan_shards(job_id, [(sid, [e.object_id for e in members]) for sid, members in plan])
         for shard_id, _ in plan:
             if shard_id in committed:
                 # Committed to the dataset before a crash could record it: the manifest is
                 # the truth, and the store's commit is idempotent.
-                store.commit_shard(job_id, shard_id, committed[shard_id], [])
+                store.commit_shard(job_id, shard_id, ShardCounts.from_dict(committed[shard_id]))
     if on_progress:
         on_progress(progress)
 
@@ -215,7 +202,7 @@ def run_job(
     shard_task = ray.remote(
         name="process_shard",  # the task's and its worker process's name (ray::process_shard)
         num_cpus=1,
-        max_calls=tasks_per_worker(params.shard_size),
+        max_calls=tasks_per_worker(params.spec.shard_size),
         max_retries=LOST_WORKER_RETRIES,
     )(_shard_task)
     params_ref = ray.put(params)
@@ -223,13 +210,13 @@ def run_job(
     # handed over by Ray: loading it in each worker instead costs about 8 s a process, most of
     # it skops' import (which walks every scikit-learn module and so imports PyTorch). Boxed,
     # so each worker fetches it once (``fetch_once``), not for every task.
-    evaluator_box = (ray.put(loaded_evaluator),)
+    decider_box = (ray.put(decider),)
 
     def submit(attempt: tuple[str, list[CorpusEntry], int]):
         shard_id, members, _ = attempt
         if store is not None:
             store.start_shard(job_id, shard_id)
-        return shard_task.remote(shard_id, members, params_ref, str(out), cache_dir, evaluator_box)
+        return shard_task.remote(shard_id, members, params_ref, str(out), cache_dir, decider_box)
 
     tasks = BoundedTasks(submit, default_in_flight(), timeout=task_timeout(params))
     for shard_id, members in plan:
@@ -259,14 +246,14 @@ def run_job(
                 if store is not None:
                     store.fail_shard(job_id, shard_id, str(finished.error))
             continue
-        summary = finished.value
-        if commit_shard(out, shard_id, Path(summary["temp_dir"]), summary["counts"]):
+        summary: ShardSummary = finished.value
+        if commit_shard(out, shard_id, summary.temp_dir, summary.counts.to_dict()):
             progress.shards_committed += 1
         if store is not None:
-            store.commit_shard(job_id, shard_id, summary["counts"], summary["objects"])
-        progress.add(summary["counts"])
-        progress.task_seconds += summary["seconds"]
-        progress.errors.extend(o for o in summary["objects"] if o["status"] == "failed")
+            store.commit_shard(job_id, shard_id, summary.counts, summary.objects)
+        progress.add(summary.counts)
+        progress.task_seconds += summary.seconds
+        progress.errors.extend(summary.failed)
         if on_progress:
             on_progress(progress)
     # Nothing is in flight any more: a temporary shard left now belongs to a task whose
@@ -280,17 +267,17 @@ def submit_job(
     corpus: str,
     dataset: str,
     params: JobParams,
-    limit: int | None = None,
     data_root: Path | None = None,
     submitter: str | None = None,
 ) -> str:
     """Queue a job for a coordinator; returns its id.
 
     ``corpus`` is ``"demo"``, a path relative to ``data_root`` (what the API stores), or an
-    absolute path (an operator's ``gmd submit``); see ``job_corpus``.
+    absolute path (an operator's ``gmd submit``); see ``job_corpus``. The job's objects are
+    the first ``params.spec.limit`` of it.
     """
-    entries = job_corpus(corpus, data_root, limit)
-    payload = {"job": params.to_dict(), "limit": limit}
+    entries = job_corpus(corpus, data_root, params.spec.limit)
+    payload = {"job": params.to_dict()}
     dataset = str(Path(dataset).resolve())
     return store.create_job(corpus, dataset, payload, len(entries), submitter).id
 
@@ -376,11 +363,19 @@ def serve_jobs(
         ran += 1
 
 
+def stored_params(payload: dict[str, Any]) -> JobParams:
+    """A stored job's parameters; a job queued before the spec kept its limit beside them."""
+    params = JobParams.from_dict(payload["job"])
+    if payload.get("limit") is not None and params.spec.limit is None:
+        params = params.with_options(limit=payload["limit"])
+    return params
+
+
 def _run_stored(store: JobStore, job, workers, address, cache_dir, data_root, lease) -> None:
-    evaluators = Path(data_root) / "evaluators" if data_root is not None else None
+    registry = Path(data_root) / "evaluators" if data_root is not None else None
     try:
-        params = JobParams.from_dict(job.params["job"])
-        entries = job_corpus(job.corpus, data_root, job.params.get("limit"))
+        params = stored_params(job.params)
+        entries = job_corpus(job.corpus, data_root, params.spec.limit)
         progress = run_job(
             entries,
             job.dataset,
@@ -390,7 +385,7 @@ def _run_stored(store: JobStore, job, workers, address, cache_dir, data_root, le
             cache_dir,
             store=store,
             job_id=job.id,
-            evaluators=evaluators,
+            registry=registry,
             still_ours=lease.held,
         )
     except Exception as error:  # a bad corpus or parameters fail the job, not the coordinator

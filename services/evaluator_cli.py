@@ -5,8 +5,9 @@ from __future__ import annotations
 import json
 import shutil
 import sys
-import uuid
 from pathlib import Path
+
+from gmd.services.job_options import add_job_options, spec_from_args
 
 
 def register(commands) -> None:
@@ -30,12 +31,9 @@ def register(commands) -> None:
     reference.add_argument(
         "--attempts", type=int, default=20, help="the judge's noisy attempts per grasp (20)"
     )
-    reference.add_argument("--limit", type=int, default=None, help="only the first N objects")
     reference.add_argument("--workers", type=int, default=None, help="local Ray CPUs")
     reference.add_argument("--address", default=None, help="existing Ray cluster")
-    reference.add_argument("--grid-step", type=float, default=0.005, help="m (0.005)")
-    reference.add_argument("--angles", type=int, default=20, help="grasp angles (20)")
-    reference.add_argument("--seed", type=int, default=0)
+    add_job_options(reference, only=("limit", "grid_step", "angles", "seed"))
     reference.add_argument("--cache-dir", default=None)
     reference.set_defaults(handler=_cmd_reference)
 
@@ -130,16 +128,14 @@ def _cmd_reference(args) -> int:
     from gmd.services.settings import load_settings
     from gmd.workers.corpus import open_corpus
     from gmd.workers.judge import JudgeParams
-    from gmd.workers.pipeline import JobParams
+    from gmd.workers.params import JobParams
 
     if args.pool < 10:
         raise ValueError("--pool must be at least 10")
     if args.attempts < 1:
         raise ValueError("--attempts must be at least 1")
-    entries = open_corpus(corpus_spec(args), limit=args.limit or None)
-    params = JobParams.from_options(
-        grid_step=args.grid_step, angles=args.angles, seed=args.seed, evaluator=PROVISIONAL
-    )
+    params = JobParams(spec_from_args(args, evaluator=PROVISIONAL))
+    entries = open_corpus(corpus_spec(args), limit=params.spec.limit)
     cache_dir = args.cache_dir or str(load_settings().cache_dir)
 
     def show(result) -> None:
@@ -273,7 +269,7 @@ def _cmd_report(args) -> int:
 
 def _cmd_show(args) -> int:
     from gmd.evaluator.model import Evaluator
-    from gmd.workers.pipeline import evaluator_path
+    from gmd.evaluator.registry import evaluator_path
 
     path = evaluator_path(args.directory)
     evaluator = Evaluator.load(path)
@@ -299,29 +295,20 @@ def _registry(data_root: str | None) -> Path:
 
 
 def _cmd_install(args) -> int:
-    from gmd.evaluator.decision import PROVISIONAL
     from gmd.evaluator.model import Evaluator
-    from gmd.workers.pipeline import DEFAULT_EVALUATOR, EVALUATOR_NAME
+    from gmd.evaluator.registry import check_installable
+    from gmd.schema.files import staged
 
-    if not EVALUATOR_NAME.fullmatch(args.name) or args.name in (DEFAULT_EVALUATOR, PROVISIONAL):
-        raise ValueError(
-            f"{args.name!r} cannot name an evaluator: use letters, digits, '.', '_' and '-' "
-            f"(up to 64), and neither {DEFAULT_EVALUATOR!r} nor {PROVISIONAL!r}"
-        )
+    check_installable(args.name)
     evaluator = Evaluator.load(args.directory)  # every hash and type checked before copying
     registry = _registry(args.data_root)
     target = registry / args.name
     if target.exists() and not args.replace:
         raise FileExistsError(f"an evaluator named {args.name!r} exists; --replace replaces it")
-    registry.mkdir(parents=True, exist_ok=True)
-    staging = registry / f".{args.name}-{uuid.uuid4().hex[:8]}"
-    shutil.copytree(args.directory, staging)
-    Evaluator.load(staging)  # what was copied is what was checked
-    if target.exists():
-        old = registry / f".{args.name}-old-{uuid.uuid4().hex[:8]}"
-        target.rename(old)
-        shutil.rmtree(old)
-    staging.rename(target)
+    # The check above only names the error early: the rename refuses a name taken meanwhile.
+    with staged(target, existing="replace" if args.replace else "refuse") as staging:
+        shutil.copytree(args.directory, staging, dirs_exist_ok=True)
+        Evaluator.load(staging)  # what was copied is what was checked
     print(
         json.dumps(
             {
@@ -337,17 +324,9 @@ def _cmd_install(args) -> int:
 
 
 def _cmd_list(args) -> int:
-    from gmd.evaluator.model import Evaluator, EvaluatorError
+    from gmd.evaluator.registry import installed_evaluators
 
     registry = _registry(args.data_root)
-    found = []
-    for path in sorted(registry.iterdir()) if registry.is_dir() else []:
-        if path.name.startswith(".") or not path.is_dir():
-            continue
-        try:
-            evaluator = Evaluator.load(path)
-            found.append({"name": path.name, "content_hash": evaluator.content_hash_})
-        except EvaluatorError as error:
-            found.append({"name": path.name, "error": str(error)})
+    found = installed_evaluators(registry)
     print(json.dumps({"registry": str(registry), "evaluators": found}, indent=2))
     return 0

@@ -31,9 +31,9 @@ from gmd.evaluator.expert_set import (
 )
 from gmd.workers.candidate_views import candidate_views
 from gmd.workers.corpus import CorpusEntry, reference_corpus
-from gmd.workers.pipeline import JobParams, load_and_prepare
+from gmd.workers.objects import prepare_entry
+from gmd.workers.params import JobParams
 from gmd.workers.rendering import DepthRenderer
-from gmd.workers.sandbox import SandboxLimits, run_sandboxed
 
 REFERENCE_POOL = "reference-demo"
 POOLS_DIR = "pools"
@@ -242,18 +242,7 @@ class CandidateViews:
     def _prepared(self, pool: CandidatePool, row: dict, params):
         key = (pool.content_hash, row["object_id"])
         if key not in self._objects:
-            entry = self._entry(pool, row)
-            limits = SandboxLimits(
-                params.limits.sandbox_seconds, params.limits.sandbox_memory_bytes
-            )
-            _, self._objects[key] = run_sandboxed(
-                load_and_prepare,
-                entry.path,
-                params,
-                None,
-                step="preparing the object",
-                limits=limits,
-            )
+            self._objects[key] = prepare_entry(self._entry(pool, row), params, None).prepared
             while len(self._objects) > self.cached_objects:
                 self._objects.popitem(last=False)
         self._objects.move_to_end(key)

@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import os
 import re
-import shutil
 from pathlib import Path
 from typing import Any
 
 import httpx
 
-from gmd.schema.files import atomic_write_json, sha256_file
+from gmd.schema.files import atomic_write_json, rename_into_place, sha256_file
 from gmd.schema.writer import shard_checksums
 
 
@@ -115,9 +114,9 @@ def pull(api_url: str, job_id: str, out: str | os.PathLike, client=None) -> dict
                 transferred += _fetch(client, url, target, size, sha256)
             if shard_checksums(work) != entry["sha256"]:
                 raise PullError(f"shard {shard_id} does not match the job's manifest")
-            if final.exists():
-                shutil.rmtree(final)
-            os.rename(work, final)
+            # Not staged: the folder outlives a failed run, so the next one resumes it. What
+            # is under the final name does not match the manifest, so it is replaced.
+            rename_into_place(work, final, existing="replace")
             complete[shard_id] = entry
     finally:
         if own:

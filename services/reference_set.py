@@ -21,7 +21,7 @@ from gmd.services.coordinator import LOST_WORKER_RETRIES
 from gmd.services.raytasks import BoundedTasks, default_in_flight, init_ray
 from gmd.workers.corpus import CorpusEntry
 from gmd.workers.judge import JudgeParams
-from gmd.workers.pipeline import JobParams
+from gmd.workers.params import JobParams
 from gmd.workers.reference import reference_object
 
 

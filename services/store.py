@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import datetime
 import uuid
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +29,8 @@ from sqlalchemy import (
     update,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
+
+from gmd.schema.shards import ObjectOutcome, ShardCounts
 
 JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled")
 FINISHED = ("succeeded", "failed", "cancelled")
@@ -335,7 +338,11 @@ class JobStore:
             shard.attempts += 1
 
     def commit_shard(
-        self, job_id: str, shard_id: str, counts: dict[str, int], objects: list[dict[str, Any]]
+        self,
+        job_id: str,
+        shard_id: str,
+        counts: ShardCounts,
+        objects: Sequence[ObjectOutcome] = (),
     ) -> bool:
         """Mark a shard committed and add its counts to the job, exactly once.
 
@@ -348,7 +355,7 @@ class JobStore:
             shard.state, shard.finished, shard.counts, shard.error = (
                 "committed",
                 _now(),
-                counts,
+                counts.to_dict(),
                 None,
             )
             if shard.started is not None:
@@ -357,22 +364,22 @@ class JobStore:
                     started = started.replace(tzinfo=datetime.UTC)
                 shard.seconds = (shard.finished - started).total_seconds()
             job = s.get(Job, job_id)
-            job.objects_done += counts["objects"]
-            job.objects_failed += counts["failed"]
-            job.grasps += counts["grasps"]
-            job.positives += counts["positives"]
-            for row in objects:
+            job.objects_done += counts.objects
+            job.objects_failed += counts.failed
+            job.grasps += counts.grasps
+            job.positives += counts.positives
+            for outcome in objects:
                 s.merge(
                     ObjectRow(
                         job_id=job_id,
                         shard_id=shard_id,
-                        object_id=row["object_id"],
-                        status=row["status"],
-                        error=row.get("error"),
-                        seconds=row.get("seconds"),
+                        object_id=outcome.object_id,
+                        status=outcome.status,
+                        error=outcome.error,
+                        seconds=outcome.seconds,
                     )
                 )
-            _event(s, job_id, "shard", {"shard_id": shard_id, **counts})
+            _event(s, job_id, "shard", {"shard_id": shard_id, **counts.to_dict()})
         return True
 
     def fail_shard(self, job_id: str, shard_id: str, error: str) -> None:

@@ -35,6 +35,8 @@ def ray_session():
     import ray
 
     ray.init(
+        # A new local instance, never a cluster another test (or process) left running.
+        address="local",
         num_cpus=2,
         include_dashboard=False,
         log_to_driver=False,

@@ -41,7 +41,6 @@ def test_bad_requests_get_a_4xx_with_a_message(client):
     cases = [
         ({**QUICK_JOB, "corpus": "../../etc"}, "outside the server's data root"),
         ({**QUICK_JOB, "corpus": "nowhere"}, "no corpus"),
-        ({**QUICK_JOB, "gripper": "hand-of-god"}, "unknown gripper"),
         ({**QUICK_JOB, "evaluator": "nosuch"}, "no evaluator named 'nosuch'"),
     ]
     for body, message in cases:
@@ -50,6 +49,12 @@ def test_bad_requests_get_a_4xx_with_a_message(client):
         assert message in response.json()["detail"]
     response = client.post("/v1/jobs", json={**QUICK_JOB, "grid_step": -1}, headers=AUTH)
     assert response.status_code == 422 and response.json()["detail"]
+    # The job spec's presets are the schema's: another gripper is refused naming them.
+    response = client.post("/v1/jobs", json={**QUICK_JOB, "gripper": "hand-of-god"}, headers=AUTH)
+    assert response.status_code == 422 and "franka" in str(response.json()["detail"])
+    # An option the spec does not have is refused, not silently ignored.
+    response = client.post("/v1/jobs", json={**QUICK_JOB, "grid-step": 0.03}, headers=AUTH)
+    assert response.status_code == 422 and "grid-step" in str(response.json()["detail"])
     # A client names an evaluator; a path is not a name.
     response = client.post("/v1/jobs", json={**QUICK_JOB, "evaluator": "/srv/x"}, headers=AUTH)
     assert response.status_code == 422

@@ -65,9 +65,9 @@ def test_the_full_protocol_runs_side_by_side_on_the_first_objects(report):
 
 def test_a_corpus_runs_as_one_job_through_a_coordinator(tmp_path):
     from gmd.services.bench.corpus_run import bench_corpus
-    from gmd.workers.pipeline import JobParams
+    from gmd.workers.params import JobParams
 
-    params = JobParams.from_options(grid_step=0.03, angles=4, views=1, image_size=64)
+    params = JobParams.of(grid_step=0.03, angles=4, views=1, image_size=64)
     report = bench_corpus(count=2, workers=1, out=str(tmp_path / "ds"), params=params)
     assert report["job"]["state"] == "succeeded" and report["objects"] == 2
     assert report["failed"] == len(report["failed_objects"]) == 0
@@ -135,7 +135,8 @@ def test_the_service_benchmark_runs_both_modes_and_worker_counts_and_judges_its_
 
 def test_the_warmed_cache_is_the_one_a_job_reads(tmp_path, monkeypatch):
     from gmd.services.bench.service import warm_cache
-    from gmd.workers.pipeline import JobParams, process_object
+    from gmd.workers.params import JobParams
+    from gmd.workers.pipeline import process_object
 
     entries = discover_corpus(Path(pybullet_data.getDataPath()) / "random_urdfs")[:1]
     warm_cache(entries, tmp_path)
@@ -143,19 +144,19 @@ def test_the_warmed_cache_is_the_one_a_job_reads(tmp_path, monkeypatch):
     assert len(warmed) == 1 and (warmed[0] / "prepared.json").exists()
     # A job's worker finds its cache through $GMD_CACHE_DIR: a hit adds no entry.
     monkeypatch.setenv("GMD_CACHE_DIR", str(tmp_path))
-    params = JobParams.from_options(grid_step=0.03, angles=4, views=1, image_size=64)
-    assert process_object(entries[0], params).row["status"] == "ok"
+    params = JobParams.of(grid_step=0.03, angles=4, views=1, image_size=64)
+    assert process_object(entries[0], params).record.status == "ok"
     assert sorted((tmp_path / "prepared").iterdir()) == warmed
 
 
 def test_a_process_of_the_machine_ceiling_that_dies_is_reported_at_once(tmp_path):
     from gmd.services.bench.service import machine_ceiling
-    from gmd.workers.pipeline import JobParams
+    from gmd.workers.params import JobParams
 
     entries = discover_corpus(Path(pybullet_data.getDataPath()) / "random_urdfs")[:1]
     # The evaluator cannot be loaded: each process dies before the barrier, and the other
     # of a pair would wait there for ever.
-    params = JobParams(evaluator=str(tmp_path / "no-evaluator"))
+    params = JobParams.of(evaluator=str(tmp_path / "no-evaluator"))
     with pytest.raises(RuntimeError, match="a process of the machine's ceiling exited with"):
         machine_ceiling(entries, params, tmp_path, rounds=1)
 

@@ -10,7 +10,7 @@ import pytest
 
 from gmd.evaluator.model import default_evaluator_path
 from gmd.schema import open_dataset
-from gmd.schema.metrics import GROUP_SPECS, METRIC_GROUPS, METRIC_NAMES, in_force_closure
+from gmd.schema.metrics import METRIC_GROUPS, METRIC_NAMES, in_force_closure
 from gmd.services.cli import main
 from gmd.services.coordinator import SHARD_PLAN
 
@@ -233,7 +233,7 @@ def test_exhaustive_run_keeps_every_candidate_with_all_36_metrics(ray_session, t
         column = grasps.column(name)
         if name in ALWAYS_DEFINED:
             assert column.null_count == 0, name
-    assert ds.manifest["job"]["params"]["groups"] == list(GROUP_SPECS)
+    assert ds.manifest["job"]["params"]["spec"]["exhaustive"] is True
 
 
 def test_metrics_option_computes_only_the_groups_asked_for(ray_session, tmp_path, capsys):
@@ -246,11 +246,19 @@ def test_metrics_option_computes_only_the_groups_asked_for(ray_session, tmp_path
     assert code == 0
     grasps = open_dataset(str(out)).grasps()
     computed = {name for name in METRIC_NAMES if grasps.column(name).null_count < grasps.num_rows}
+    # The groups asked for, and the nominal trial the provisional rule asks for itself.
     assert computed <= set(
-        METRIC_GROUPS["contacts"] + METRIC_GROUPS["wrench"] + METRIC_GROUPS["shape"]
+        METRIC_GROUPS["contacts"]
+        + METRIC_GROUPS["wrench"]
+        + METRIC_GROUPS["shape"]
+        + METRIC_GROUPS["trial"]
     )
     assert grasps.column("axis_alignment").null_count == 0
-    assert grasps.column("sim_success").null_count == grasps.num_rows
+    # The provisional rule labels as in a plain job: the nominal trial for exactly the
+    # grasps in force closure.
+    antipodal = grasps.column("antipodal_angle").to_numpy(zero_copy_only=False)
+    trialled = ~np.isnan(grasps.column("sim_success").to_numpy(zero_copy_only=False))
+    assert np.array_equal(trialled, antipodal <= np.arctan(0.8))
     # With the evaluator the asked groups come for every grasp and the labels are the
     # lazy evaluator's: the grasps its coarse tree passes got the trials too, not all did.
     out = tmp_path / "evaluated"
@@ -286,21 +294,21 @@ def test_a_shard_labels_with_the_evaluator_its_driver_handed_over(tmp_path):
     """The coordinator loads and verifies the job's evaluator once and Ray hands it to every
     shard task: the task labels with that very object and loads none by name."""
     from gmd.evaluator.model import Evaluator
+    from gmd.evaluator.registry import cached_evaluator
     from gmd.schema.writer import create_dataset
     from gmd.workers.corpus import demo_corpus
-    from gmd.workers.pipeline import JobParams, evaluator_for, process_shard
+    from gmd.workers.params import JobParams
+    from gmd.workers.pipeline import process_shard
 
-    params = JobParams.from_options(
-        grid_step=0.02, angles=6, views=1, image_size=64, fill_in_budget=0
-    )
+    params = JobParams.of(grid_step=0.02, angles=6, views=1, image_size=64, fill_in_budget=0)
     create_dataset(tmp_path, job={}, gripper=params.gripper.to_dict(), evaluator={"id": "x"})
     entries = [demo_corpus()[0]]
     by_name = process_shard("shard-00000", entries, params, str(tmp_path))
-    assert by_name["counts"]["positives"] > 0  # the shipped evaluator finds grasps here
+    assert by_name.counts.positives > 0  # the shipped evaluator finds grasps here
 
     refusing = Evaluator.load(default_evaluator_path())
     refusing.fine_.xgb_threshold_ = refusing.fine_.svm_threshold_ = 2.0  # accepts nothing
-    evaluator_for.cache_clear()
-    handed = process_shard("shard-00001", entries, params, str(tmp_path), evaluator=refusing)
-    assert handed["counts"]["positives"] == 0
-    assert evaluator_for.cache_info().currsize == 0
+    cached_evaluator.cache_clear()
+    handed = process_shard("shard-00001", entries, params, str(tmp_path), decider=refusing)
+    assert handed.counts.positives == 0
+    assert cached_evaluator.cache_info().currsize == 0

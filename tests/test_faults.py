@@ -1,7 +1,6 @@
 """Nothing is lost and nothing repeated when Ray workers and nodes die, or when the
 coordinator or the API is killed."""
 
-import dataclasses
 import http.client
 import json
 import os
@@ -21,17 +20,12 @@ from hypothesis import strategies as st
 
 from gmd.services.coordinator import submit_job
 from gmd.services.store import JobStore, sqlite_url
-from gmd.workers.pipeline import JobParams
-from gmd.workers.rendering import CameraParams
-from gmd.workers.sampling import SamplingParams
+from gmd.workers.params import JobParams
 
 pytestmark = pytest.mark.chaos
 
-PARAMS = JobParams(
-    sampling=SamplingParams(grid_step=0.02, n_angles=6),
-    camera=CameraParams(n_views=1, width=64, height=64),
-    shard_size=1,
-    evaluator="provisional",
+PARAMS = JobParams.of(
+    grid_step=0.02, angles=6, views=1, image_size=64, shard_size=1, evaluator="provisional"
 )
 
 CHAOS = textwrap.dedent(
@@ -45,7 +39,7 @@ CHAOS = textwrap.dedent(
     from gmd.services.coordinator import run_job
     from gmd.services.store import JobStore
     from gmd.workers.corpus import demo_corpus
-    from gmd.workers.pipeline import JobParams
+    from gmd.workers.params import JobParams
 
     root, params = Path(sys.argv[1]), JobParams.from_dict(json.loads(sys.argv[2]))
     kills, removals, seed = int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
@@ -110,7 +104,7 @@ CHAOS = textwrap.dedent(
     cluster.shutdown()
     """
 )
-CHAOS_PARAMS = dataclasses.replace(PARAMS, sampling=SamplingParams(grid_step=0.012, n_angles=8))
+CHAOS_PARAMS = PARAMS.with_options(grid_step=0.012, angles=8)
 
 
 def test_worker_kills_and_node_removals_lose_and_repeat_nothing(tmp_path):
@@ -196,7 +190,7 @@ def _queue(root):
     url = sqlite_url(root / "jobs.db")
     store = JobStore(url)
     store.migrate()
-    job_id = submit_job(store, "demo", str(root / "dataset"), PARAMS, limit=N_SHARDS)
+    job_id = submit_job(store, "demo", str(root / "dataset"), PARAMS.with_options(limit=N_SHARDS))
     return url, store, job_id
 
 

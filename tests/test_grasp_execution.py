@@ -8,15 +8,13 @@ import pytest
 from gmd.schema.conventions import project_grasps, wrap_angle
 from gmd.workers.corpus import CorpusEntry
 from gmd.workers.grasp_execution import GraspTester, InPlanePose
-from gmd.workers.pipeline import JobParams
-from gmd.workers.preparation import PrepareParams
-from gmd.workers.rendering import CameraParams
+from gmd.workers.params import JobParams
 from gmd.workers.sampling import SamplingParams
 
 # A small image keeps rendering cheap; a pixel is still under 2 mm on the table.
-PARAMS = JobParams(
-    prepare=PrepareParams(target_size=0.06),  # the box's longest side: it keeps its size
-    camera=CameraParams(width=320, height=320),
+PARAMS = JobParams.of(
+    target_size=0.06,  # the box's longest side: it keeps its size
+    image_size=320,
 )
 
 

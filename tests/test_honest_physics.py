@@ -8,13 +8,14 @@ import pytest
 from gmd.schema.metrics import METRIC_NAMES, METRIC_TO_GROUP
 from gmd.workers.corpus import demo_corpus
 from gmd.workers.gripper import PRESETS, GripperSpec
+from gmd.workers.objects import object_metrics
+from gmd.workers.params import JobParams
 from gmd.workers.physics import TrialParams, world_for
-from gmd.workers.pipeline import JobParams, object_metrics
 from gmd.workers.sampling import SamplingParams, grasp_height
 
 pytestmark = pytest.mark.physics
 
-PARAMS = JobParams.from_options(grid_step=0.01, angles=6)
+PARAMS = JobParams.of(grid_step=0.01, angles=6)
 TRIALS_PER_OBJECT = 24
 
 
@@ -25,7 +26,7 @@ def demo_objects(tmp_path_factory):
     cache = tmp_path_factory.mktemp("honest-cache")
     objects = []
     for entry in demo_corpus():
-        found = object_metrics(entry, PARAMS, cache, {})
+        found = object_metrics(entry, PARAMS, cache)
         closure = np.flatnonzero(found.store.aux["force_closure"] == 1)
         other = np.setdiff1d(np.arange(len(found.store)), closure)
         rng = np.random.default_rng(7)
@@ -81,11 +82,13 @@ def test_every_trial_output_is_one_a_rigid_grasp_can_produce(demo_objects):
     trials = invalid = collisions = agree = 0
     for object_id, found, chosen in demo_objects:
         store = found.store
-        world = world_for(gripper)
-        world.trial_counts.clear()
+        counted = store.context.trials
+        trials_before, invalid_before = counted.trials, counted.n_invalid
         store.compute_all(["shake", "collision"], chosen)
-        trials += world.trial_counts["trials"]
-        invalid += world.trial_counts["trials"] - sum(store.aux["trial_invalid"][chosen] == 0)
+        trials += counted.trials - trials_before
+        invalid += counted.n_invalid - invalid_before
+        # Every invalid trial is one of the chosen grasps', marked as such.
+        assert counted.n_invalid - invalid_before == sum(store.aux["trial_invalid"][chosen] > 0)
         v = {name: store.values[name][chosen] for name in METRIC_NAMES}
         valid = store.aux["trial_invalid"][chosen] == 0
         ran = valid & (v["approach_collision"] == 0)

@@ -13,9 +13,7 @@ from gmd.schema import open_dataset
 from gmd.services.coordinator import run_job
 from gmd.workers.corpus import discover_corpus
 from gmd.workers.meshes import LoadLimits, MeshRejected, load_mesh
-from gmd.workers.pipeline import JobParams
-from gmd.workers.rendering import CameraParams
-from gmd.workers.sampling import SamplingParams
+from gmd.workers.params import JobParams
 from gmd.workers.sandbox import SandboxFailure, SandboxLimits, run_sandboxed
 
 from .hostile_corpus import make_hostile_corpus
@@ -93,9 +91,11 @@ def test_a_hostile_corpus_finishes_with_every_good_object_annotated(ray_session,
     corpus, expected = make_hostile_corpus(tmp_path)
     entries = discover_corpus(corpus)
     assert {e.object_id for e in entries} == GOOD | set(expected)
-    params = JobParams(
-        sampling=SamplingParams(grid_step=0.02, n_angles=4),
-        camera=CameraParams(n_views=1, width=64, height=64),
+    params = JobParams.of(
+        grid_step=0.02,
+        angles=4,
+        views=1,
+        image_size=64,
         shard_size=4,
         evaluator="provisional",
         limits=LoadLimits(sandbox_seconds=120, sandbox_memory_bytes=512 * 1024**2),

@@ -78,20 +78,17 @@ def test_an_objects_labels_do_not_depend_on_what_the_worker_did_before(private_c
     # outcomes (demo object 004 gave 19 positives alone, 16 after objects 000 and 001).
     # Every object now starts from a world built afresh.
     from gmd.workers.corpus import demo_corpus
-    from gmd.workers.pipeline import JobParams, process_object
-    from gmd.workers.rendering import CameraParams
-    from gmd.workers.sampling import SamplingParams
+    from gmd.workers.params import JobParams
+    from gmd.workers.pipeline import process_object
 
-    params = JobParams(
-        sampling=SamplingParams(grid_step=0.012, n_angles=8),
-        camera=CameraParams(n_views=1, width=64, height=64),
-        evaluator="provisional",
+    params = JobParams.of(
+        grid_step=0.012, angles=8, views=1, image_size=64, evaluator="provisional"
     )
     demo = demo_corpus()
     alone = process_object(demo[4], params, private_cache)
     for other in (demo[0], demo[1]):
         process_object(other, params, private_cache)
     later = process_object(demo[4], params, private_cache)
-    assert alone.row["n_positive"] > 0
+    assert alone.record.n_positive > 0
     for name in ("label", "sim_success", "final_width", "lift_slip"):
         np.testing.assert_array_equal(alone.grasps[name], later.grasps[name], err_msg=name)

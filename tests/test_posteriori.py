@@ -234,24 +234,20 @@ def test_noisy_trials_stop_once_they_cannot_change_the_verdict_and_agree_with_al
 
     sequential, full = _store(box, offsets, phis, z=0.02), _store(box, offsets, phis, z=0.02)
     everything = np.arange(len(offsets))
-    world = world_for(GRIPPER)
-    world.trial_counts.clear()
     settled = sequential.complete_until_settled(everything, accept)
-    sequential_trials = world.trial_counts["trials"]
-    world.trial_counts.clear()
+    sequential_trials = sequential.context.trials.trials
     complete = full.complete(everything)
     assert np.array_equal(accept(settled), accept(complete))
     runs = sequential.aux["noisy_trials_aux"]
     assert (runs >= 1).all() and (runs <= 5).all() and runs.sum() < 5 * len(offsets)
     assert sequential_trials == runs.sum() + len(offsets)  # the noisy ones and each shake
-    assert world.trial_counts["trials"] == 6 * len(offsets)
+    assert full.context.trials.trials == 6 * len(offsets)
     # A grasp that ran every draw has the full protocol's values.
     five = runs == 5
     np.testing.assert_array_equal(settled[five, rate], complete[five, rate])
 
     never = _store(box, offsets, phis, z=0.02)
-    world.trial_counts.clear()
     never.complete_until_settled(everything, lambda X: np.zeros(len(X), bool))
-    assert world.trial_counts["trials"] == len(offsets)  # no noisy trial can change "no"
+    assert never.context.trials.trials == len(offsets)  # no noisy trial can change "no"
     assert np.isnan(never.values["robust_success_rate"]).all()
     assert (never.aux["noisy_trials_aux"] == 0).all()

@@ -37,8 +37,8 @@ from gmd.workers.corpus import CorpusEntry  # noqa: E402
 from gmd.workers.grasp_execution import GraspTester, InPlanePose  # noqa: E402
 from gmd.workers.judge import OUTCOMES  # noqa: E402
 from gmd.workers.metrics import MetricParams  # noqa: E402
-from gmd.workers.pipeline import JobParams, grasps_metrics  # noqa: E402
-from gmd.workers.preparation import PrepareParams  # noqa: E402
+from gmd.workers.objects import grasps_metrics  # noqa: E402
+from gmd.workers.params import JobParams  # noqa: E402
 
 SIZE = 40
 NET = NetParams(width_scale=20.0)
@@ -98,9 +98,9 @@ def test_wilson_interval_and_sign_test_match_their_closed_forms():
 
 def test_robust_epsilon_is_the_mean_epsilon_of_the_perturbed_grasps(write_box, private_cache):
     entry = CorpusEntry("box.stl", str(write_box(extents=(0.04, 0.06, 0.05))))
-    exact = JobParams(
-        prepare=PrepareParams(target_size=0.06),
-        metrics=MetricParams(
+    exact = JobParams.of(
+        target_size=0.06,
+        metric_params=MetricParams(
             position_sigma=0.0, angle_sigma=0.0, friction_range=(1.0, 1.0), com_sigma=0.0
         ),
     )
@@ -119,7 +119,9 @@ def test_robust_epsilon_is_the_mean_epsilon_of_the_perturbed_grasps(write_box, p
     np.testing.assert_allclose(store.metric("robust_epsilon"), nominal, rtol=1e-12)
     assert nominal[0] > 0 and nominal[2] == 0
     # With the default noise a grasp 2 mm from the end of the box often slips off it.
-    noisy = grasps_metrics(entry, dataclasses.replace(exact, metrics=MetricParams()), centers, phis)
+    noisy = grasps_metrics(
+        entry, dataclasses.replace(exact, metric_params=MetricParams()), centers, phis
+    )
     robust = noisy.metric("robust_epsilon")
     assert robust[0] > robust[1] > 0 and robust[2] == 0
 

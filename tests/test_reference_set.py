@@ -8,7 +8,7 @@ from gmd.evaluator.expert_set import POOL_STRATA, REFERENCE_ANNOTATOR, read_expe
 from gmd.services.reference_set import build_reference
 from gmd.workers.corpus import discover_corpus, reference_corpus
 from gmd.workers.judge import JudgeParams
-from gmd.workers.pipeline import JobParams
+from gmd.workers.params import JobParams
 from gmd.workers.reference import reference_pool
 
 
@@ -48,7 +48,7 @@ def test_a_reference_set_is_labelled_by_the_judges_rate_against_its_threshold(
     trimesh.creation.box((0.04, 0.05, 0.06)).export(corpus / "box.stl")
     trimesh.creation.cylinder(radius=0.02, height=0.07).export(corpus / "can.stl")
     (corpus / "broken.obj").write_text("this is not a mesh\n")
-    params = JobParams.from_options(grid_step=0.01, angles=4, evaluator="provisional")
+    params = JobParams.of(grid_step=0.01, angles=4, evaluator="provisional")
     judge = JudgeParams(attempts=3)
     summary = build_reference(
         discover_corpus(corpus), tmp_path / "ref.parquet", params, pool_size=12, judge=judge

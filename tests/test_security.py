@@ -345,20 +345,19 @@ def test_an_object_past_its_time_limit_fails_with_the_reason(private_cache):
 
     from gmd.workers.corpus import demo_corpus
     from gmd.workers.meshes import LoadLimits
-    from gmd.workers.pipeline import JobParams, process_object
+    from gmd.workers.params import JobParams
+    from gmd.workers.pipeline import process_object
 
-    params = JobParams(limits=LoadLimits(object_seconds=0.3), evaluator="provisional")
+    params = JobParams.of(limits=LoadLimits(object_seconds=0.3), evaluator="provisional")
     started = time.monotonic()
     result = process_object(demo_corpus()[10], params, private_cache)  # the mug: minutes
     assert time.monotonic() - started < 30
-    assert result.row["status"] == "failed"
-    assert "took longer than 0.3 s" in result.row["error"]
+    assert result.record.status == "failed"
+    assert "took longer than 0.3 s" in result.record.error
     # The limit is the worker's: the next object runs normally (no timer left behind).
-    quick = dataclasses.replace(
-        params, limits=LoadLimits(), sampling=dataclasses.replace(params.sampling, grid_step=0.05)
-    )
-    after = process_object(demo_corpus()[0], quick, private_cache).row
-    assert after["status"] == "ok", after["error"]
+    quick = dataclasses.replace(params.with_options(grid_step=0.05), limits=LoadLimits())
+    after = process_object(demo_corpus()[0], quick, private_cache).record
+    assert after.status == "ok", after.error
 
 
 # -- 6. gmd pull and a server that lies -------------------------------------------------------

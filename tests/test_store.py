@@ -7,18 +7,19 @@ from pathlib import Path
 
 import pytest
 
+from gmd.schema.shards import ObjectOutcome, ShardCounts
 from gmd.services.store import JobStore, sqlite_url
 
 
 def tiny_job(grid_step: float, n_angles: int):
     """Job parameters that annotate a demo object in about a second."""
-    from gmd.workers.pipeline import JobParams
-    from gmd.workers.rendering import CameraParams
-    from gmd.workers.sampling import SamplingParams
+    from gmd.workers.params import JobParams
 
-    return JobParams(
-        sampling=SamplingParams(grid_step=grid_step, n_angles=n_angles),
-        camera=CameraParams(n_views=1, width=64, height=64),
+    return JobParams.of(
+        grid_step=grid_step,
+        angles=n_angles,
+        views=1,
+        image_size=64,
         shard_size=1,
         evaluator="provisional",
     )
@@ -129,10 +130,10 @@ def test_a_shard_commits_once_and_the_job_counts_it_once(store):
     store.plan_shards(job.id, plan)  # a restarted coordinator plans again: no duplicates
     assert [s.shard_id for s in store.shards(job.id)] == ["shard-00000", "shard-00001"]
     store.start_shard(job.id, "shard-00000", worker="node-1")
-    counts = {"objects": 2, "failed": 1, "grasps": 40, "positives": 20}
+    counts = ShardCounts(objects=2, failed=1, grasps=40, positives=20)
     objects = [
-        {"object_id": "a", "status": "ok", "seconds": 1.0},
-        {"object_id": "b", "status": "failed", "error": "empty mesh"},
+        ObjectOutcome("a", "ok", None, 1.0),
+        ObjectOutcome("b", "failed", "empty mesh", None),
     ]
     assert store.commit_shard(job.id, "shard-00000", counts, objects) is True
     assert store.commit_shard(job.id, "shard-00000", counts, objects) is False
@@ -151,9 +152,7 @@ def test_events_resume_after_the_last_id_seen(store):
     store.claim_job("c")
     store.plan_shards(job.id, [("shard-00000", ["a"])])
     store.start_shard(job.id, "shard-00000")
-    store.commit_shard(
-        job.id, "shard-00000", {"objects": 1, "failed": 0, "grasps": 2, "positives": 1}, []
-    )
+    store.commit_shard(job.id, "shard-00000", ShardCounts(objects=1, grasps=2, positives=1))
     store.finish_job(job.id, "succeeded")
     events = store.events(job.id)
     assert [e.kind for e in events] == ["queued", "state", "shard", "state"]
@@ -195,8 +194,8 @@ def test_the_coordinator_runs_queued_jobs_and_records_every_shard(ray_session, s
     from gmd.services.coordinator import serve_jobs, submit_job
 
     params = tiny_job(0.03, 4)
-    good = submit_job(store, "demo", str(tmp_path / "good"), params, limit=2)
-    bad = submit_job(store, "demo", str(tmp_path / "bad"), params, limit=1)
+    good = submit_job(store, "demo", str(tmp_path / "good"), params.with_options(limit=2))
+    bad = submit_job(store, "demo", str(tmp_path / "bad"), params.with_options(limit=1))
     # A corrupt parameter set fails its job, not the coordinator.
     with store.session() as s, s.begin():
         from gmd.services.store import Job
@@ -210,7 +209,8 @@ def test_the_coordinator_runs_queued_jobs_and_records_every_shard(ray_session, s
     dataset = open_dataset(job.dataset)
     assert job.grasps == dataset.grasps().num_rows
     failed = store.job(bad)
-    assert failed.state == "failed" and "invalid job parameters: seed:" in failed.error
+    assert failed.state == "failed" and "invalid job parameters:" in failed.error
+    assert "spec.seed: Input should be a valid integer" in failed.error
     events = store.events(good)
     kinds = [e.kind for e in events]
     assert kinds[0] == "queued" and kinds.count("shard") == 2 and kinds[-1] == "state"
@@ -264,7 +264,7 @@ def test_cancelling_a_running_job_stops_it_and_keeps_what_was_committed(
     from gmd.services.coordinator import serve_jobs, submit_job
 
     params = tiny_job(0.02, 6)
-    job_id = submit_job(store, "demo", str(tmp_path / "data"), params, limit=12)
+    job_id = submit_job(store, "demo", str(tmp_path / "data"), params.with_options(limit=12))
     worker = threading.Thread(
         target=serve_jobs, args=(JobStore(store.url), "c"), kwargs={"once": True}
     )

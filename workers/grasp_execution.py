@@ -21,10 +21,10 @@ import numpy as np
 
 from gmd.schema.conventions import project_points, wrap_angle
 from gmd.workers.corpus import CorpusEntry
-from gmd.workers.meshes import load_mesh
+from gmd.workers.objects import prepare_entry
+from gmd.workers.params import JobParams
 from gmd.workers.physics import world_for
-from gmd.workers.pipeline import JobParams
-from gmd.workers.preparation import PreparedObject, prepare_object
+from gmd.workers.preparation import PreparedObject
 from gmd.workers.rendering import (
     intrinsics_matrix,
     look_at_extrinsics,
@@ -284,10 +284,10 @@ class GraspTester:
     ):
         self.entry = entry
         self.params = params
-        loaded = load_mesh(entry.path, params.limits)
-        self.prepared: PreparedObject = prepare_object(
-            loaded, params.gripper, params.prepare, cache_dir
-        )
+        # The project's own test objects: prepared in this process, not in a sandbox.
+        self.prepared: PreparedObject = prepare_entry(
+            entry, params, cache_dir, sandboxed=False
+        ).prepared
 
     def placed_mesh(self, pose: InPlanePose = InPlanePose()):
         """trimesh.Trimesh, the object's surface in the world at ``pose``."""

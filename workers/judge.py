@@ -11,11 +11,10 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
+import shutil
 import subprocess
 import sys
 import tempfile
-import uuid
 from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -153,10 +152,13 @@ def convex_parts(obj: JudgeObject, params: JudgeParams, cache_dir: Path | None =
             raise RuntimeError(f"convex decomposition failed: {tail[0]}")
         parts = _read_parts(target)
         if cached is not None:
-            cache.mkdir(parents=True, exist_ok=True)
-            temp = cache / f".{key}.{uuid.uuid4().hex[:8]}.npz"
-            os.replace(target, temp)
-            os.replace(temp, cached)
+            # Here, not at the top: the decompose child imports this module, and gmd.schema
+            # would cost it pyarrow's import.
+            from gmd.schema.files import staged
+
+            # Moved, not renamed: the temporary folder may lie on another filesystem.
+            with staged(cached, directory=False, existing="replace") as temp:
+                shutil.move(target, temp)
     return parts
 
 

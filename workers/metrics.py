@@ -29,7 +29,7 @@ from gmd.schema.metrics import (
 )
 from gmd.workers.contacts import ContactResult, compute_contacts
 from gmd.workers.gripper import GripperSpec
-from gmd.workers.physics import TrialNoise, TrialParams, world_for
+from gmd.workers.physics import TrialCounts, TrialNoise, TrialParams, world_for
 from gmd.workers.priori import (
     FOOTPRINT_GRID,
     PAD_GRID,
@@ -74,6 +74,7 @@ class ObjectContext:
     candidates : Candidates, the object's (centred, merged) grasps
     center_of_mass : (3,) float64, metres; mass : float, kg
     collision_path, body_pose : the physics body (see ``PreparedObject``)
+    trials : TrialCounts, every trial run for this object so far (``run_trials``)
     """
 
     mesh: object
@@ -90,6 +91,7 @@ class ObjectContext:
 
     def __post_init__(self) -> None:
         self.radius = object_radius(self.mesh, self.center_of_mass)
+        self.trials = TrialCounts()
 
     def rng(self, purpose: str) -> np.random.Generator:
         """A generator fixed by the job seed, the object and the purpose, so a group's
@@ -104,6 +106,13 @@ class ObjectContext:
         if not world.holds(self.collision_path, self.mass, self.body_pose):
             world.load_object(self.collision_path, self.mass, self.body_pose)
         return world
+
+    def run_trials(self, centers: np.ndarray, phis: np.ndarray, **options) -> dict[str, np.ndarray]:
+        """``PhysicsWorld.run_trials`` on this object with its trial parameters, counted
+        in ``trials``; ``options`` are its ``shake`` and ``noise``."""
+        run = self.world().run_trials(centers, phis, self.trial_params, **options)
+        self.trials.add(run)
+        return run
 
     def subset(self, indices: np.ndarray) -> Candidates:
         return Candidates(self.candidates.centers[indices], self.candidates.phis[indices])
@@ -231,9 +240,7 @@ class MetricStore:
                 open_rows = open_rows[~self._settled(todo, open_rows, outcomes, accept)]
                 if len(open_rows) == 0:
                     break
-                run = ctx.world().run_trials(
-                    grasps.centers[open_rows], grasps.phis[open_rows], ctx.trial_params, noise=noise
-                )
+                run = ctx.run_trials(grasps.centers[open_rows], grasps.phis[open_rows], noise=noise)
                 outcomes.record(draw, open_rows, run)
             self.seconds["robust_trials"] += time.perf_counter() - started
             self.computed["robust_trials"] += len(todo)
@@ -403,12 +410,12 @@ def _robust_priori(
 
 def _trial(ctx: ObjectContext, store: MetricStore, idx: np.ndarray) -> dict[str, np.ndarray]:
     grasps = ctx.subset(idx)
-    return ctx.world().run_trials(grasps.centers, grasps.phis, ctx.trial_params)
+    return ctx.run_trials(grasps.centers, grasps.phis)
 
 
 def _shake(ctx: ObjectContext, store: MetricStore, idx: np.ndarray) -> dict[str, np.ndarray]:
     grasps = ctx.subset(idx)
-    return ctx.world().run_trials(grasps.centers, grasps.phis, ctx.trial_params, shake=True)
+    return ctx.run_trials(grasps.centers, grasps.phis, shake=True)
 
 
 def trial_noises(ctx: ObjectContext) -> list[TrialNoise]:
@@ -429,9 +436,8 @@ def _robust_trials(
 ) -> dict[str, np.ndarray]:
     outcomes = NoisyOutcomes(len(idx), ctx.metric_params.robust_trials)
     grasps = ctx.subset(idx)
-    world = ctx.world()
     for draw, noise in enumerate(trial_noises(ctx)):
-        run = world.run_trials(grasps.centers, grasps.phis, ctx.trial_params, noise=noise)
+        run = ctx.run_trials(grasps.centers, grasps.phis, noise=noise)
         outcomes.record(draw, np.arange(len(idx)), run)
     return outcomes.metrics()
 

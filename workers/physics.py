@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 import tempfile
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -64,6 +64,35 @@ INVALID_REASONS = (
     "finger penetration",
     "object rose more than the hand",
 )
+
+
+@dataclass
+class TrialCounts:
+    """Trials run, and those that were not data by reason (``INVALID_REASONS``).
+
+    Attributes
+    ----------
+    trials : int
+    invalid : Counter reason -> trials
+    """
+
+    trials: int = 0
+    invalid: Counter[str] = field(default_factory=Counter)
+
+    def add(self, run: dict[str, np.ndarray]) -> None:
+        """Count a batch of ``PhysicsWorld.run_trials``, from its ``trial_invalid`` codes."""
+        codes = np.asarray(run["trial_invalid"], np.int64)
+        self.trials += len(codes)
+        for code in codes[codes > 0]:
+            self.invalid[INVALID_REASONS[code - 1]] += 1
+
+    @property
+    def n_invalid(self) -> int:
+        return sum(self.invalid.values())
+
+    def by_reason(self) -> dict[str, int]:
+        """Invalid trials by reason, in the order the checks run; reasons with none left out."""
+        return {reason: self.invalid[reason] for reason in INVALID_REASONS if self.invalid[reason]}
 
 
 class TrialInvalid(Exception):
@@ -164,8 +193,6 @@ class PhysicsWorld:
         )
         self.object: int | None = None
         self.state: int | None = None
-        # Trials run and invalid trials by reason since the last reset (per object).
-        self.trial_counts: Counter[str] = Counter()
 
     def _set_pad_friction(self, factor: float) -> None:
         # Bullet multiplies the bodies' lateral coefficients and combines spinning friction
@@ -292,7 +319,9 @@ class PhysicsWorld:
         metrics : dict of (n,) float64, the TRIAL_METRICS (and SHAKE_METRICS with
             ``shake``), plus ``center_shift_aux``: the object-frame distance between the
             grasp centre before closing and the hand after closing, and ``trial_invalid``:
-            1 where the trial was not data (its outputs null, ``sim_success`` 0)
+            0 where the trial was data, else why not as 1 + the reason's index in
+            ``INVALID_REASONS`` (its outputs null, ``sim_success`` 0; ``TrialCounts``
+            counts them)
         """
         if self.object is None:
             raise RuntimeError("load_object must be called before run_trials")
@@ -309,14 +338,13 @@ class PhysicsWorld:
         self._apply_noise(noise)
         try:
             for i, (center, phi) in enumerate(zip(centers, phis, strict=True)):
-                self.trial_counts["trials"] += 1
                 try:
                     outcome = self._trial(center, float(phi), params, shake)
                     outcome["trial_invalid"] = 0.0
                 except TrialInvalid as invalid:
-                    self.trial_counts[invalid.reason] += 1
                     # Not data: nothing of it is kept, and it never counts as a success.
-                    outcome = {"sim_success": 0.0, "approach_collision": 0.0, "trial_invalid": 1.0}
+                    code = float(INVALID_REASONS.index(invalid.reason) + 1)
+                    outcome = {"sim_success": 0.0, "approach_collision": 0.0, "trial_invalid": code}
                 for name, value in outcome.items():
                     results[name][i] = value
         finally:

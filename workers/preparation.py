@@ -11,15 +11,14 @@ import contextlib
 import hashlib
 import json
 import os
-import shutil
 import sys
-import uuid
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from gmd.workers.gripper import GripperSpec
+from gmd.workers.job import JOB_DEFAULTS
 from gmd.workers.meshes import LoadedMesh, MeshRejected
 
 CACHE_VERSION = "1"
@@ -27,7 +26,8 @@ CACHE_VERSION = "1"
 
 @dataclass(frozen=True)
 class PrepareParams:
-    target_size: float = 0.12  # m, longest side of the resting object's bounding box
+    # m, longest side of the resting object's bounding box: a job option (the spec's default)
+    target_size: float = JOB_DEFAULTS.target_size
     fit_fraction: float = 0.8  # the footprint's short side must fit this share of the opening
     # kg/m^3. Household objects as solids: foams and hollow bodies near 200, woods 400-800,
     # plastics 900-1400. Each object draws its density log-uniformly from this range, fixed
@@ -141,29 +141,22 @@ def prepare_object(
     """
     import trimesh
 
+    from gmd.schema.files import staged
     from gmd.workers.physics import world_for
 
     cache_dir = Path(cache_dir or default_cache_root()) / "prepared"
     entry = cache_dir / _cache_key(loaded, params, gripper)
     record_path = entry / "prepared.json"
     if not record_path.exists():
-        entry.parent.mkdir(parents=True, exist_ok=True)
-        work = entry.parent / f".tmp-{entry.name}-{uuid.uuid4().hex[:8]}"
-        work.mkdir()
-        try:
+        # "keep": another worker may cache the same mesh first; the same key is the same
+        # result, so theirs is used.
+        with staged(entry, existing="keep") as work:
             density = object_density(loaded.content_hash, params)
             record = _prepare_uncached(
                 loaded.mesh, gripper, params, work, world_for(gripper), density
             )
             with open(work / "prepared.json", "w") as handle:
                 json.dump(record, handle)
-            try:
-                os.rename(work, entry)
-            except OSError:  # another worker cached the same mesh first; use theirs
-                shutil.rmtree(work, ignore_errors=True)
-        finally:
-            if work.exists():
-                shutil.rmtree(work, ignore_errors=True)
     with open(record_path) as handle:
         record = json.load(handle)
     pose = np.array(record["pose"])

@@ -23,7 +23,8 @@ from gmd.schema.metrics import GROUP_SPECS, METRIC_NAMES
 from gmd.workers.corpus import CorpusEntry
 from gmd.workers.judge import JudgeObject, JudgeParams, judge_grasps, judge_labels
 from gmd.workers.meshes import MeshRejected
-from gmd.workers.pipeline import JobParams, object_metrics, object_rng
+from gmd.workers.objects import object_metrics, object_rng
+from gmd.workers.params import JobParams
 
 
 def reference_pool(
@@ -72,12 +73,11 @@ def reference_object(
         judge's attempts by outcome) and ``columns`` (expert-set columns of the pool)
     """
     started = time.perf_counter()
-    row: dict[str, Any] = {"object_id": entry.object_id}
     result: dict[str, Any] = {"object_id": entry.object_id, "status": "ok", "error": None}
     try:
-        found = object_metrics(entry, params, Path(cache_dir) if cache_dir else None, row)
+        found = object_metrics(entry, params, Path(cache_dir) if cache_dir else None)
         store = found.store
-        rng = object_rng(params.seed, f"reference:{entry.object_id}")
+        rng = object_rng(params.spec.seed, f"reference:{entry.object_id}")
         values = store.values
         pool, strata = reference_pool(
             store.aux["force_closure"], values["contact_found"], pool_size, rng
@@ -92,7 +92,7 @@ def reference_object(
             np.column_stack([centers, phis]),
             params.gripper,
             judge,
-            object_rng(params.seed, f"judge:{entry.object_id}"),
+            object_rng(params.spec.seed, f"judge:{entry.object_id}"),
             Path(cache_dir) if cache_dir else None,
         )
         result["judge_seconds"] = time.perf_counter() - judged

@@ -12,6 +12,8 @@ from functools import cache
 
 import numpy as np
 
+from gmd.workers.job import JOB_DEFAULTS
+
 # EGL is the only headless platform pyrender supports without a display; it must be chosen
 # before PyOpenGL is first imported anywhere in the process.
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
@@ -19,9 +21,10 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 @dataclass(frozen=True)
 class CameraParams:
-    n_views: int = 5
-    width: int = 600
-    height: int = 600
+    # Views and image size are job options: their defaults are the spec's.
+    n_views: int = JOB_DEFAULTS.views
+    width: int = JOB_DEFAULTS.image_size
+    height: int = JOB_DEFAULTS.image_size
     fov_deg: float = 45.0  # vertical field of view
     distance: tuple[float, float] = (0.45, 0.60)  # m from the look-at point
     max_inclination_deg: float = 10.0

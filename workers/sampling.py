@@ -12,12 +12,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from gmd.workers.gripper import GripperSpec
+from gmd.workers.job import JOB_DEFAULTS
 
 
 @dataclass(frozen=True)
 class SamplingParams:
-    grid_step: float = 0.005  # m between neighbouring centres
-    n_angles: int = 20  # uniformly over [-pi/2, pi/2)
+    # The density is a job option: its default is the spec's (``gmd.workers.job``).
+    grid_step: float = JOB_DEFAULTS.grid_step  # m between neighbouring centres
+    n_angles: int = JOB_DEFAULTS.angles  # uniformly over [-pi/2, pi/2)
     depth: float = 0.10  # m below the object's top for the grasp plane (the paper's D)
     plane_clearance: float = 0.015  # m, lowest grasp plane above the table
     # m the palm stays above the object's top: the plane is at most the gripper's reach

@@ -10,11 +10,12 @@ import datetime
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, create_model
 
-from gmd.evaluator.decision import DEFAULT_FILL_IN_BUDGET
+from gmd.evaluator.registry import EVALUATOR_NAME
 from gmd.schema.files import redact_paths
 from gmd.services.store import FINISHED
+from gmd.workers.job import JobSpec, is_local_option
 
 
 class Message(BaseModel):
@@ -34,7 +35,7 @@ def _no_nul(value: str) -> str:
 PathText = Annotated[str, AfterValidator(_no_nul)]
 
 # An evaluator a job may name: "default", "provisional" or one the operator registered.
-EvaluatorName = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")]
+EvaluatorName = Annotated[str, Field(pattern=f"^{EVALUATOR_NAME.pattern}$")]
 
 
 def public_corpus(corpus: str) -> str:
@@ -45,30 +46,37 @@ def public_corpus(corpus: str) -> str:
 # -- jobs --------------------------------------------------------------------------------------
 
 
-class JobCreate(BaseModel):
-    corpus: PathText = Field(
-        description="'demo', or a corpus directory under the server's data root"
+def _job_create_fields() -> dict[str, Any]:
+    """The request's fields: the corpus, and every option of the job spec the API offers
+    (``gmd.workers.job``; the local-only analysis options are left out), the evaluator
+    narrowed to a name."""
+    fields: dict[str, Any] = {
+        "corpus": (
+            PathText,
+            Field(description="'demo', or a corpus directory under the server's data root"),
+        )
+    }
+    for name, info in JobSpec.model_fields.items():
+        if not is_local_option(name):
+            fields[name] = (info.annotation, info)
+    spec_evaluator = JobSpec.model_fields["evaluator"]
+    fields["evaluator"] = (
+        EvaluatorName,
+        Field(
+            default=spec_evaluator.default,
+            description="'default', 'provisional', or the name of an evaluator the operator "
+            "installed (gmd evaluator install); never a path",
+        ),
     )
-    limit: int | None = Field(default=None, ge=1, description="only the first N objects")
-    grid_step: float = Field(default=0.005, gt=0, le=0.1, description="m between centres")
-    angles: int = Field(default=20, ge=1, le=180)
-    views: int = Field(default=5, ge=1, le=50)
-    image_size: int = Field(default=600, ge=32, le=2048)
-    shard_size: int = Field(default=4, ge=1, le=1000)
-    gripper: PathText = "default"
-    evaluator: EvaluatorName = Field(
-        default="default",
-        description="'default', 'provisional', or the name of an evaluator the operator "
-        "registered (gmd evaluator install); never a path",
-    )
-    seed: int = Field(default=0, ge=0, le=2**32 - 1)
-    fill_in_budget: int = Field(
-        default=DEFAULT_FILL_IN_BUDGET,
-        ge=0,
-        le=100_000,
-        description="coarse positives per object labelled fully (spread over position and "
-        "angle); the others are not kept; 0 for all",
-    )
+    return fields
+
+
+JobCreate = create_model(
+    "JobCreate",
+    __config__=ConfigDict(extra="forbid"),
+    __doc__="A corpus job to queue: the corpus and the job's options (the job spec's).",
+    **_job_create_fields(),
+)
 
 
 class JobError(BaseModel):

@@ -3,7 +3,6 @@ folder and no links."""
 
 from __future__ import annotations
 
-import os
 import re
 import shutil
 import stat
@@ -13,10 +12,13 @@ import uuid
 import zipfile
 from pathlib import Path, PurePosixPath
 
+from gmd.schema.files import STAGING_PREFIX, staged
+
 # An archive may unpack to at most this many times its own size (archive bombs).
 MAX_EXPANSION = 50
 MAX_MEMBERS = 100_000
-TEMP_PREFIX = ".tmp-"
+# What a corpus being unpacked is named (staged's), which remove_stale_uploads looks for.
+TEMP_PREFIX = STAGING_PREFIX
 
 
 class UploadRejected(ValueError):
@@ -46,12 +48,10 @@ def unpack(archive: Path, corpora: Path, max_bytes: int) -> tuple[str, int, int]
         many members, or more than ``MAX_EXPANSION`` times the archive's size unpacked
     """
     corpus_id = uuid.uuid4().hex
-    # Unpacked under a temporary name and renamed when whole: a crash mid-way leaves no
-    # partial corpus, only a temporary folder that remove_stale_uploads clears.
-    target = corpora / f"{TEMP_PREFIX}{corpus_id}"
     budget = min(max_bytes * MAX_EXPANSION, archive.stat().st_size * MAX_EXPANSION + 1)
-    target.mkdir(parents=True)
-    try:
+    # A refused archive leaves nothing; a crash mid-way leaves no partial corpus, only a
+    # staging folder that remove_stale_uploads clears.
+    with staged(corpora / corpus_id) as target:
         if zipfile.is_zipfile(archive):
             files, size = _unzip(archive, target, budget)
         elif tarfile.is_tarfile(archive):
@@ -60,10 +60,6 @@ def unpack(archive: Path, corpora: Path, max_bytes: int) -> tuple[str, int, int]
             raise UploadRejected("the upload is neither a zip nor a tar archive")
         if files == 0:
             raise UploadRejected("the archive holds no files")
-    except BaseException:
-        shutil.rmtree(target, ignore_errors=True)
-        raise
-    os.rename(target, corpora / corpus_id)
     return corpus_id, files, size
 
 

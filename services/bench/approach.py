@@ -21,8 +21,10 @@ import pyarrow.dataset as pads
 
 from gmd.workers.corpus import CorpusEntry, demo_corpus
 from gmd.workers.gripper import GripperSpec
+from gmd.workers.job import JobSpec
+from gmd.workers.objects import load_and_prepare
+from gmd.workers.params import JobParams
 from gmd.workers.physics import TrialParams, world_for
-from gmd.workers.pipeline import JobParams, load_and_prepare
 
 
 def _entries(objects) -> dict[str, CorpusEntry]:
@@ -50,9 +52,10 @@ def bench_approach(dataset: str | Path, cache_dir: Path | None = None) -> dict[s
     root = Path(dataset)
     manifest = json.loads((root / "manifest.json").read_text())
     try:
-        params = JobParams.from_dict(manifest["job"])
+        params = JobParams.from_dict(manifest["job"]["params"])
     except (KeyError, ValueError):  # a dataset of another version: its gripper at least
-        params = JobParams(gripper=GripperSpec.from_dict(manifest.get("gripper", {})))
+        gripper = GripperSpec.from_dict(manifest.get("gripper", {}))
+        params = JobParams(JobSpec.parse({"gripper": gripper.name}), gripper=gripper)
     grasps = pads.dataset(sorted(root.glob("shards/*/grasps.parquet"))).to_table(
         columns=["object_id", "x", "y", "z", "phi", "label"]
     )
@@ -68,7 +71,7 @@ def bench_approach(dataset: str | Path, cache_dir: Path | None = None) -> dict[s
             continue
         rows = np.flatnonzero((object_ids == object_id) & (labels == 1))
         distinct = np.unique(np.round(poses[rows], 6), axis=0)
-        _, prepared = load_and_prepare(entries[object_id].path, params, cache_dir)
+        prepared = load_and_prepare(entries[object_id].path, params, cache_dir).prepared
         world = world_for(params.gripper)
         world.load_object(prepared.collision_path, prepared.mass, prepared.body_pose)
         touched = 0

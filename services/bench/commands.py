@@ -10,6 +10,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from gmd.services.job_options import add_job_options, spec_from_args
+
 
 def register(commands) -> None:
     """Add ``gmd bench`` and its sub-commands to the CLI's sub-parsers."""
@@ -111,16 +113,11 @@ def _lazy_parser(kinds) -> None:
         "lazy", help="the lazy evaluator against exhaustive metrics on the same objects"
     )
     lazy.add_argument("--objects", type=int, default=3, help="demo objects (default 3)")
-    lazy.add_argument("--grid-step", type=float, default=0.01, help="m (0.01)")
-    lazy.add_argument("--angles", type=int, default=10, help="grasp angles (10)")
-    lazy.add_argument("--evaluator", default="default", help="evaluator directory")
-    lazy.add_argument("--seed", type=int, default=0)
     lazy.add_argument("--first", type=int, default=0, help="first demo object (0)")
-    lazy.add_argument(
-        "--fill-in-budget",
-        type=int,
-        default=None,
-        help="the job run's fill-in budget (default: the job default)",
+    add_job_options(
+        lazy,
+        only=("grid_step", "angles", "evaluator", "seed", "fill_in_budget"),
+        defaults={"grid_step": 0.01, "angles": 10},
     )
     lazy.set_defaults(handler=_lazy)
 
@@ -130,11 +127,15 @@ def _lazy(args) -> int:
 
     if args.objects < 1:
         raise ValueError("--objects must be at least 1")
-    from gmd.evaluator.decision import DEFAULT_FILL_IN_BUDGET
-
-    budget = DEFAULT_FILL_IN_BUDGET if args.fill_in_budget is None else args.fill_in_budget
+    spec = spec_from_args(args)
     report = bench_lazy(
-        args.objects, args.grid_step, args.angles, args.evaluator, args.seed, args.first, budget
+        args.objects,
+        spec.grid_step,
+        spec.angles,
+        spec.evaluator,
+        spec.seed,
+        args.first,
+        spec.fill_in_budget,
     )
     print(json.dumps(report, indent=2))
     return 0
@@ -147,14 +148,7 @@ def _service_parser(kinds) -> None:
     service.add_argument(
         "--objects", type=int, default=24, help="random_urdfs objects (default 24)"
     )
-    service.add_argument("--grid-step", type=float, default=0.005, help="m (paper: 0.005)")
-    service.add_argument("--angles", type=int, default=20, help="grasp angles (paper: 20)")
-    service.add_argument(
-        "--shard-size",
-        type=int,
-        default=4,
-        help="objects per shard, at most (default 4, the job's)",
-    )
+    add_job_options(service, only=("grid_step", "angles", "shard_size"))
     service.add_argument("--seconds", type=float, default=10.0, help="API load duration")
     service.add_argument(
         "--modes",
@@ -187,12 +181,13 @@ def _service(args) -> int:
             "--ceiling-rounds 0 or more"
         )
     modes = tuple(mode.strip() for mode in args.modes.split(",") if mode.strip())
+    spec = spec_from_args(args)
     report = bench_service(
         args.objects,
-        args.grid_step,
-        args.angles,
+        spec.grid_step,
+        spec.angles,
         args.seconds,
-        args.shard_size,
+        spec.shard_size,
         modes,
         args.rounds,
         args.ceiling_rounds,
@@ -244,9 +239,7 @@ def _pipeline_parser(kinds) -> None:
         help="also measure exhaustive mode (all 36 metrics for every grasp; about 850 "
         "CPU-s per object) instead of estimating it",
     )
-    pipeline.add_argument("--grid-step", type=float, default=None, help="m (paper: 0.005)")
-    pipeline.add_argument("--angles", type=int, default=None, help="grasp angles (paper: 20)")
-    pipeline.add_argument("--seed", type=int, default=0)
+    add_job_options(pipeline, only=("grid_step", "angles", "seed"))
     pipeline.add_argument(
         "--baseline",
         type=int,
@@ -269,14 +262,15 @@ def _pipeline(args) -> int:
         raise ValueError(f"--cores takes comma-separated integers, got {args.cores!r}") from None
     if args.objects < 1 or args.workers < 1 or min(cores) < 1:
         raise ValueError("--objects, --workers and every --cores entry must be at least 1")
+    spec = spec_from_args(args)
     report = bench_pipeline(
         args.objects,
         args.workers,
         cores,
         args.exhaustive,
-        args.grid_step,
-        args.angles,
-        args.seed,
+        spec.grid_step,
+        spec.angles,
+        spec.seed,
         min(args.baseline, args.objects),
     )
     if args.out:
@@ -294,8 +288,7 @@ def _corpus_parser(kinds) -> None:
     corpus.add_argument("--count", type=int, default=1000, help="first N objects (1000: all)")
     corpus.add_argument("--workers", type=int, default=2, help="Ray workers (2)")
     corpus.add_argument("--out", default=None, help="keep the dataset here")
-    corpus.add_argument("--grid-step", type=float, default=0.005, help="m (paper: 0.005)")
-    corpus.add_argument("--angles", type=int, default=20, help="grasp angles (paper: 20)")
+    add_job_options(corpus, only=("grid_step", "angles"))
     corpus.add_argument("--report", default=None, help="also write the JSON report here")
     corpus.set_defaults(handler=_corpus)
 
@@ -303,11 +296,11 @@ def _corpus_parser(kinds) -> None:
 def _corpus(args) -> int:
     from gmd.schema.files import atomic_write_json
     from gmd.services.bench.corpus_run import bench_corpus
-    from gmd.workers.pipeline import JobParams
+    from gmd.workers.params import JobParams
 
     if args.count < 1 or args.workers < 1:
         raise ValueError("--count and --workers must be at least 1")
-    params = JobParams.from_options(grid_step=args.grid_step, angles=args.angles)
+    params = JobParams(spec_from_args(args))
     report = bench_corpus(args.count, args.workers, args.out, params)
     if args.report:
         atomic_write_json(args.report, report)

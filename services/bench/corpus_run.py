@@ -22,7 +22,7 @@ from gmd.services.bench import machine
 from gmd.services.bench.pipeline import PAPER_CORPUS
 from gmd.services.coordinator import submit_job
 from gmd.services.store import JobStore, sqlite_url
-from gmd.workers.pipeline import JobParams
+from gmd.workers.params import JobParams
 
 SAMPLE_SECONDS = 5.0
 
@@ -48,7 +48,7 @@ def bench_corpus(
     store = JobStore(url)
     store.migrate()
     corpus = str(Path(pybullet_data.getDataPath()) / "random_urdfs")
-    job_id = submit_job(store, corpus, str(dataset), params, limit=count)
+    job_id = submit_job(store, corpus, str(dataset), params.with_options(limit=count))
     env = {**os.environ, "GMD_CACHE_DIR": str(work / "cache"), "RAY_AUTH_MODE": "disabled"}
     env.pop("RAY_ADDRESS", None)
     command = [sys.executable, "-m", "gmd.services.cli", "coordinator", "--once"]
@@ -84,9 +84,9 @@ def bench_corpus(
             "angles": params.sampling.n_angles,
             "views": params.camera.n_views,
             "image_size": params.camera.width,
-            "evaluator": params.evaluator,
-            "fill_in_budget": params.fill_in_budget,
-            "shard_size": params.shard_size,
+            "evaluator": params.spec.evaluator,
+            "fill_in_budget": params.spec.fill_in_budget,
+            "shard_size": params.spec.shard_size,
         },
         "wall_seconds": wall,
         "objects": len(objects),

@@ -2,25 +2,20 @@
 
 from __future__ import annotations
 
-import dataclasses
 import datetime
 import time
 from typing import Any
 
 import numpy as np
 
-from gmd.evaluator.decision import DEFAULT_FILL_IN_BUDGET, FINE
-from gmd.schema.metrics import GROUP_SPECS
+from gmd.evaluator.decision import FINE
+from gmd.evaluator.registry import cached_evaluator
 from gmd.services.bench import machine
 from gmd.workers.corpus import demo_corpus
-from gmd.workers.physics import world_for
-from gmd.workers.pipeline import (
-    JobParams,
-    evaluator_for,
-    label_grasps,
-    object_metrics,
-)
-from gmd.workers.sampling import SamplingParams
+from gmd.workers.job import JOB_DEFAULTS
+from gmd.workers.objects import object_metrics
+from gmd.workers.params import JobParams
+from gmd.workers.pipeline import label_grasps
 
 RUNS = ("exhaustive", "sequential", "job")
 
@@ -32,7 +27,7 @@ def bench_lazy(
     evaluator: str = "default",
     seed: int = 0,
     first: int = 0,
-    fill_in_budget: int = DEFAULT_FILL_IN_BUDGET,
+    fill_in_budget: int = JOB_DEFAULTS.fill_in_budget,
 ) -> dict[str, Any]:
     """Three labellings of the same demo objects, side by side in this process.
 
@@ -45,30 +40,23 @@ def bench_lazy(
     (b)'s labels differ from (a)'s, over all grasps and over the coarse positives (what the
     sequential rule decided).
     """
-    base = JobParams(
-        sampling=SamplingParams(grid_step=grid_step, n_angles=n_angles),
-        seed=seed,
-        evaluator=evaluator,
-    )
+    base = JobParams.of(grid_step=grid_step, angles=n_angles, seed=seed, evaluator=evaluator)
     jobs = {
-        "exhaustive": dataclasses.replace(base, groups=tuple(GROUP_SPECS), fill_in_budget=0),
-        "sequential": dataclasses.replace(base, fill_in_budget=0),
-        "job": dataclasses.replace(base, fill_in_budget=fill_in_budget),
+        "exhaustive": base.with_options(exhaustive=True, fill_in_budget=0),
+        "sequential": base.with_options(fill_in_budget=0),
+        "job": base.with_options(fill_in_budget=fill_in_budget),
     }
-    model = evaluator_for(evaluator)
-    world = world_for(base.gripper)
+    model = cached_evaluator(evaluator, None, base.gripper.friction)
     rows = []
     for entry in demo_corpus()[first : first + n_objects]:
         runs = {}
         for name, job in jobs.items():
-            found = object_metrics(entry, job, None, {})
-            store = found.store
-            world.trial_counts.clear()
+            store = object_metrics(entry, job, None).store
             started = time.perf_counter()
-            decided = label_grasps(store, job)
+            decided = label_grasps(store, job, model)
             runs[name] = {
                 "seconds": time.perf_counter() - started,
-                "trials": int(world.trial_counts["trials"]),
+                "trials": store.context.trials.trials,
                 "label": decided.label,
                 "stage": decided.stage,
                 "noisy": store.aux.get("noisy_trials_aux"),

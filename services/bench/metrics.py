@@ -11,13 +11,11 @@ import numpy as np
 
 from gmd.schema.metrics import GROUP_SPECS, POSTERIORI_GROUPS
 from gmd.services.bench import machine
-from gmd.workers.contacts import centre_on_contacts, compute_contacts, ray_backend
+from gmd.workers.contacts import ray_backend
 from gmd.workers.corpus import demo_corpus
-from gmd.workers.gripper import GripperSpec
-from gmd.workers.meshes import load_mesh
-from gmd.workers.metrics import MetricStore, ObjectContext
-from gmd.workers.preparation import prepare_object
-from gmd.workers.sampling import sample_candidates
+from gmd.workers.metrics import MetricStore
+from gmd.workers.objects import object_metrics
+from gmd.workers.params import JobParams
 from gmd.workers.wrench import epsilon_by_hull, primitive_wrenches, wrench_metrics
 
 # Candidates timed per object for each posteriori group (each is a full PyBullet trial or
@@ -31,28 +29,19 @@ def bench_metrics(n_objects: int = 3, seed: int = 0) -> dict[str, Any]:
     Each group is timed alone: the groups it needs are computed first and not counted. Also
     times the batched epsilon against one qhull call per grasp on the same candidates.
     """
-    gripper = GripperSpec()
+    params = JobParams.of(seed=seed)
+    gripper = params.gripper
     rng = np.random.default_rng(seed)
     rows, backend = [], None
     eps_batched = eps_hull = 0.0
     eps_grasps = 0
     for entry in demo_corpus()[:n_objects]:
-        prepared = prepare_object(load_mesh(entry.path), gripper)
-        sampled = sample_candidates(prepared.mesh.bounds, gripper)
+        found = object_metrics(entry, params, None, sandboxed=False)
+        prepared, sampled, grasps = found.prepared, found.sampled, found.candidates
         backend = ray_backend(prepared.mesh)
-        contacts = compute_contacts(prepared.mesh, sampled, gripper)
-        grasps, _, _ = centre_on_contacts(prepared.mesh, sampled, contacts, gripper)
-        context = ObjectContext(
-            prepared.mesh,
-            grasps,
-            prepared.com,
-            prepared.mass,
-            prepared.collision_path,
-            prepared.body_pose,
-            gripper,
-            seed=seed,
-            object_id=entry.object_id,
-        )
+        # A store of its own, without the contacts found while centring: every group,
+        # contacts included, is timed here.
+        context = found.store.context
         store = MetricStore(context)
         found = None
         costs = {}

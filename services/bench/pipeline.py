@@ -17,13 +17,15 @@ from typing import Any
 
 import numpy as np
 
+from gmd.evaluator.registry import cached_evaluator
 from gmd.schema.metrics import GROUP_SPECS
 from gmd.services.bench import children_cpu_seconds, machine
 from gmd.workers.corpus import demo_corpus
+from gmd.workers.job import JOB_DEFAULTS
+from gmd.workers.params import JobParams
 from gmd.workers.physics import world_for
-from gmd.workers.pipeline import JobParams, evaluator_for, process_object, write_results
+from gmd.workers.pipeline import process_object, write_results
 from gmd.workers.rendering import renderer_for
-from gmd.workers.sampling import SamplingParams
 
 PAPER_CORPUS = 20_000  # objects in the paper's corpus (§4)
 CPU_GOAL = 10.0  # CPU-seconds per object at the paper's density, default evaluator
@@ -36,34 +38,34 @@ def _pipeline_task(entry, params_dict: dict, cache_dir: str, dataset_root: str) 
     # What a worker does once, not per object: load the evaluator, open the EGL context,
     # build the physics world (each is cached per process, so only a first task pays).
     started = time.perf_counter()
-    evaluator_for(params.evaluator)
+    decider = cached_evaluator(params.spec.evaluator, None, params.gripper.friction)
     renderer_for(params.camera.width, params.camera.height)
     world_for(params.gripper)
     startup = time.perf_counter() - started
     children_before = children_cpu_seconds()
     cpu_before = time.process_time()
-    result = process_object(entry, params, Path(cache_dir))
-    seconds = dict(result.stage_seconds)
+    result = process_object(entry, params, Path(cache_dir), decider)
+    seconds = result.times.flat()
     started = time.perf_counter()
-    if result.row["status"] == "ok":
+    if result.record.status == "ok":
         write_results(f"shard-{entry.object_id.replace('/', '_')}", [result], params, dataset_root)
     seconds["write"] = time.perf_counter() - started
     own = resource.getrusage(resource.RUSAGE_SELF)
     children = resource.getrusage(resource.RUSAGE_CHILDREN)  # for the sandbox's peak RSS
     children_cpu = children_cpu_seconds() - children_before
-    row = result.row
+    row = result.record
     return {
         "object": entry.object_id,
-        "status": row["status"],
-        "error": row.get("error"),
+        "status": row.status,
+        "error": row.error,
         "cpu_seconds": time.process_time() - cpu_before + children_cpu,
         "sandbox_cpu_seconds": children_cpu,
-        "wall_seconds": row["seconds"] + seconds["write"],
+        "wall_seconds": row.seconds + seconds["write"],
         "stage_seconds": seconds,
         "group_candidates": dict(result.group_candidates),
-        "candidates": row.get("n_candidates"),
-        "grasps": row.get("n_unique"),
-        "trials": row.get("n_trials"),
+        "candidates": row.n_candidates,
+        "grasps": row.n_unique,
+        "trials": row.n_trials,
         "worker_pid": os.getpid(),
         "worker_startup_seconds": startup,
         "peak_rss_mb": own.ru_maxrss / 1024,
@@ -99,20 +101,20 @@ def bench_pipeline(
         of each group. The projection to the paper's corpus divides the mean CPU-seconds per
         object by the cores, assuming perfect scaling (``gmd bench service`` measures it).
     """
-    sampling = SamplingParams()
-    sampling = dataclasses.replace(
-        sampling,
-        grid_step=grid_step or sampling.grid_step,
-        n_angles=n_angles or sampling.n_angles,
+    params = JobParams.of(
+        grid_step=grid_step or JOB_DEFAULTS.grid_step,
+        angles=n_angles or JOB_DEFAULTS.angles,
+        seed=seed,
+        shard_size=1,
     )
-    params = JobParams(sampling=sampling, seed=seed, shard_size=1)
+    sampling = params.sampling
     runs = {"lazy": params}
     if baseline:
         runs["full_protocol"] = dataclasses.replace(
-            params, fill_in_budget=0, sequential_trials=False
+            params.with_options(fill_in_budget=0), sequential_trials=False
         )
     if exhaustive:
-        runs["exhaustive"] = dataclasses.replace(params, groups=tuple(GROUP_SPECS))
+        runs["exhaustive"] = params.with_options(exhaustive=True)
     entries = demo_corpus()[:n_objects]
     measured: dict[str, list[dict]] = {}
     started = time.perf_counter()
@@ -163,8 +165,8 @@ def bench_pipeline(
         "workers": workers,
         "density": {"grid_step": sampling.grid_step, "n_angles": sampling.n_angles},
         "camera": {"views": params.camera.n_views, "size": params.camera.width},
-        "evaluator": params.evaluator,
-        "fill_in_budget": params.fill_in_budget,
+        "evaluator": params.spec.evaluator,
+        "fill_in_budget": params.spec.fill_in_budget,
         "sequential_trials": params.sequential_trials,
         "cpu_seconds_per_object": cpu,
         "goal_cpu_seconds_per_object": CPU_GOAL,
@@ -238,7 +240,7 @@ def _exhaustive_figures(lazy: list[dict], exhaustive: list[dict] | None, params)
             "object": row["object"],
             "lazy_cpu_seconds": row["cpu_seconds"],
             "lazy_trials": row["trials"],
-            "exhaustive_trials": row["grasps"] * (1 + params.metrics.robust_trials),
+            "exhaustive_trials": row["grasps"] * (1 + params.metric_params.robust_trials),
             "exhaustive_cpu_seconds_estimated": estimate,
         }
         if exhaustive is not None:

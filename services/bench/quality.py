@@ -43,7 +43,6 @@ import pyarrow.parquet as pq
 import pybullet_data
 from scipy.stats import binomtest, norm
 
-from gmd.evaluator.decision import DEFAULT_FILL_IN_BUDGET
 from gmd.evaluator.expert_set import default_reference_path
 from gmd.evaluator.training import best_roc_threshold
 from gmd.schema.evaluation import jaccard_accuracy
@@ -51,7 +50,6 @@ from gmd.schema.export import object_mask
 from gmd.schema.files import atomic_write_json
 from gmd.schema.grasps import PlanarGrasps
 from gmd.schema.loader import GraspImageDataset, grasp_targets, split_by_object
-from gmd.schema.metrics import resolve_groups
 from gmd.schema.reader import open_dataset
 from gmd.services.coordinator import run_job
 from gmd.services.raytasks import init_ray
@@ -65,11 +63,12 @@ from gmd.workers.corpus import (
 )
 from gmd.workers.generated import GeneratedSpec, generated_recipes
 from gmd.workers.grasp_execution import GraspTester, GraspView, InPlanePose
+from gmd.workers.job import JOB_DEFAULTS
 from gmd.workers.judge import AttemptNoise, Judge, JudgeObject, JudgeParams
-from gmd.workers.pipeline import JobParams, grasps_metrics, object_rng
+from gmd.workers.objects import grasps_metrics, object_rng
+from gmd.workers.params import JobParams
 from gmd.workers.preparation import PrepareParams, default_cache_root
 from gmd.workers.rendering import CameraParams
-from gmd.workers.sampling import SamplingParams
 
 # Every label policy: the label-level comparison covers them all.
 POLICIES = ("hybrid", "hybrid_job", "epsilon", "sim_success")
@@ -165,7 +164,7 @@ class QualityParams:
     label_sample: int = 40
     judge: JudgeParams = field(default_factory=JudgeParams)
     trained: tuple[str, ...] = PAPER_POLICIES
-    fill_in_budget: int = DEFAULT_FILL_IN_BUDGET
+    fill_in_budget: int = JOB_DEFAULTS.fill_in_budget
 
     def __post_init__(self) -> None:
         unknown = [p for p in self.trained if p not in POLICIES]
@@ -205,19 +204,17 @@ class QualityParams:
         need (the hybrid labels are the lazy evaluator's, unchanged by them), and the
         evaluator's fill-in runs the full protocol (every coarse positive, all noisy
         trials): the reference the cheaper ``hybrid_job`` labels are measured against."""
-        camera = CameraParams(
-            n_views=self.n_views,
-            width=self.image_size,
-            height=self.image_size,
-            fov_deg=self.fov_deg,
-        )
-        return JobParams(
-            prepare=self.prepare,
-            sampling=SamplingParams(grid_step=self.grid_step, n_angles=self.n_angles),
-            camera=camera,
+        return JobParams.of(
+            grid_step=self.grid_step,
+            angles=self.n_angles,
+            views=self.n_views,
+            image_size=self.image_size,
+            target_size=self.prepare.target_size,
             seed=self.job_seed,
             shard_size=1,
-            groups=resolve_groups("robust_priori,trial"),
+            metrics="robust_priori,trial",
+            prepare=self.prepare,
+            camera=CameraParams(fov_deg=self.fov_deg),
             sequential_trials=False,
         )
 
@@ -227,10 +224,8 @@ class QualityParams:
         evaluator asks for, noisy trials stopped once they cannot change the label, at most
         ``fill_in_budget`` grasps filled in per object)."""
         return dataclasses.replace(
-            self.job_params(),
-            groups=(),
+            self.job_params().with_options(metrics=None, fill_in_budget=self.fill_in_budget),
             sequential_trials=True,
-            fill_in_budget=self.fill_in_budget,
         )
 
 

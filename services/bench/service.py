@@ -25,6 +25,7 @@ import httpx
 import numpy as np
 import pybullet_data
 
+from gmd.evaluator.registry import cached_evaluator
 from gmd.schema import open_dataset
 from gmd.services.bench import children_cpu_seconds, machine
 from gmd.services.coordinator import submit_job
@@ -33,7 +34,8 @@ from gmd.services.store import JobStore, sqlite_url
 from gmd.workers.corpus import CorpusEntry, discover_corpus
 from gmd.workers.gripper import GripperSpec
 from gmd.workers.meshes import load_mesh
-from gmd.workers.pipeline import JobParams, evaluator_for, process_object
+from gmd.workers.params import JobParams
+from gmd.workers.pipeline import process_object
 from gmd.workers.preparation import prepare_object
 
 SPEEDUP_GOAL, OVERHEAD_GOAL, GOAL_OBJECTS = 1.8, 0.05, 20
@@ -126,7 +128,7 @@ def bench_service(
         "--shard-size",
         str(shard_size),
     ]
-    params = JobParams.from_options(  # the job's, for the ceiling's plain processes
+    params = JobParams.of(  # the job's, for the ceiling's plain processes
         grid_step=grid_step,
         angles=n_angles,
         views=VIEWS,
@@ -334,11 +336,11 @@ def _timed_objects(
     entries: list[CorpusEntry], params: dict[str, Any], cache: str, barrier: Any, results: Any
 ) -> None:
     job = JobParams.from_dict(params)
-    evaluator = evaluator_for(job.evaluator)
-    process_object(entries[0], job, cache_dir=Path(cache), evaluator=evaluator)
+    decider = cached_evaluator(job.spec.evaluator, None, job.gripper.friction)
+    process_object(entries[0], job, Path(cache), decider)
     barrier.wait()
     wall, cpu = time.perf_counter(), time.process_time() + children_cpu_seconds()
-    rows = [process_object(e, job, cache_dir=Path(cache), evaluator=evaluator).row for e in entries]
+    rows = [process_object(e, job, Path(cache), decider).record for e in entries]
     results.put(
         {
             "wall_seconds": time.perf_counter() - wall,
@@ -484,7 +486,7 @@ def _api_latency(work: Path, env: dict[str, str], gmd: list[str], seconds: float
     url = sqlite_url(work / "jobs.db")
     store = JobStore(url)
     store.migrate()
-    job_id = submit_job(store, "demo", str(work / "served"), JobParams(shard_size=1), limit=4)
+    job_id = submit_job(store, "demo", str(work / "served"), JobParams.of(shard_size=1, limit=4))
     port = _free_port()
     env = {**env, "GMD_DATABASE_URL": url, "GMD_API__DEV_MODE": "1"}
     coordinator = subprocess.Popen(

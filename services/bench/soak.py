@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from typing import Any
 
@@ -11,9 +10,8 @@ import psutil
 
 from gmd.services.bench import machine
 from gmd.workers.corpus import demo_corpus
-from gmd.workers.pipeline import JobParams, process_object
-from gmd.workers.rendering import CameraParams
-from gmd.workers.sampling import SamplingParams
+from gmd.workers.params import JobParams
+from gmd.workers.pipeline import process_object
 
 # Leaks planted by ``bench_soak(leak_bytes=...)``, to show that its check catches one.
 _PLANTED: list[bytearray] = []
@@ -39,9 +37,11 @@ def bench_soak(
         raise ValueError(f"--objects must exceed the warm-up ({warmup}) by at least 3")
     # Small jobs: every stage runs (load, prepare, sample, metrics, trials, render, label),
     # so each has its chance to leak, at a few objects per second.
-    params = JobParams(
-        sampling=SamplingParams(grid_step=0.025, n_angles=4),
-        camera=CameraParams(n_views=2, width=96, height=96),
+    params = JobParams.of(
+        grid_step=0.025,
+        angles=4,
+        views=2,
+        image_size=96,
         evaluator="provisional",  # the evaluator's own memory is covered by its loading once
     )
     corpus = demo_corpus()
@@ -50,7 +50,7 @@ def bench_soak(
     started = time.perf_counter()
     for index in range(n_objects):
         entry = corpus[index % len(corpus)]
-        run = dataclasses.replace(params, seed=seed + index // len(corpus))
+        run = params.with_options(seed=seed + index // len(corpus))
         process_object(entry, run, None)
         if leak_bytes:
             _PLANTED.append(bytearray(b"x" * leak_bytes))

@@ -8,13 +8,12 @@ from typing import Any
 import numpy as np
 
 from gmd.services.bench import machine
-from gmd.workers.contacts import centre_on_contacts, compute_contacts, ray_backend
+from gmd.workers.contacts import ray_backend
 from gmd.workers.corpus import demo_corpus
-from gmd.workers.gripper import GripperSpec
-from gmd.workers.meshes import load_mesh
+from gmd.workers.objects import object_metrics
+from gmd.workers.params import JobParams
 from gmd.workers.physics import PhysicsWorld, TrialParams, world_for
-from gmd.workers.preparation import prepare_object
-from gmd.workers.sampling import sample_candidates
+from gmd.workers.time_limits import StageTimes
 
 RAW_STEPS = 2000
 # Simulation steps of a nominal trial that reaches the grasp pose; the approach before it is
@@ -31,19 +30,18 @@ def bench_trials(n_objects: int = 3, max_trials: int = 200, seed: int = 0) -> di
     density, times ``compute_contacts`` over all candidates and ``run_trials`` over up to
     ``max_trials`` force-closure grasps drawn with ``seed``.
     """
-    gripper = GripperSpec()
+    params = JobParams.of(seed=seed)
+    gripper = params.gripper
     rng = np.random.default_rng(seed)
     rows = []
     backend = None
     for entry in demo_corpus()[:n_objects]:
-        prepared = prepare_object(load_mesh(entry.path), gripper)
-        sampled = sample_candidates(prepared.mesh.bounds, gripper)
+        times = StageTimes()
+        found = object_metrics(entry, params, None, times, sandboxed=False)
+        prepared, sampled, grasps = found.prepared, found.sampled, found.candidates
         backend = ray_backend(prepared.mesh)
-        started = time.perf_counter()
-        contacts = compute_contacts(prepared.mesh, sampled, gripper)
-        grasps, contacts, _ = centre_on_contacts(prepared.mesh, sampled, contacts, gripper)
-        contact_seconds = time.perf_counter() - started
-        closure = np.flatnonzero(contacts.metrics["force_closure"] == 1)
+        contact_seconds = times.stages["contacts"] + times.stages["centre"]
+        closure = np.flatnonzero(found.store.aux["force_closure"] == 1)
         chosen = rng.choice(closure, size=min(max_trials, len(closure)), replace=False)
         world = world_for(gripper)
         world.load_object(prepared.collision_path, prepared.mass, prepared.body_pose)

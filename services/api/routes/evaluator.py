@@ -23,7 +23,9 @@ from gmd.services.api.models import (
 from gmd.services.settings import Settings
 from gmd.workers.corpus import CorpusEntry, CorpusError, open_corpus
 from gmd.workers.meshes import MeshRejected
-from gmd.workers.pipeline import JobParams, grasps_metrics, label_grasps
+from gmd.workers.objects import grasps_metrics
+from gmd.workers.params import JobParams
+from gmd.workers.pipeline import label_grasps
 
 MAX_VECTORS = 10_000  # about 3 MB of JSON, within the body limit
 MAX_GRASPS = 10_000
@@ -93,7 +95,8 @@ async def evaluate_grasps(
     entry = await asyncio.to_thread(_corpus_entry, body.corpus, body.object_id, settings)
     # One physics world per process: requests that simulate take turns.
     async with request.app.state.physics_lock:
-        result = await asyncio.to_thread(_evaluate_grasps, entry, body.grasps)
+        served = request.app.state.evaluator
+        result = await asyncio.to_thread(_evaluate_grasps, entry, body.grasps, served)
     return result
 
 
@@ -108,19 +111,19 @@ def _corpus_entry(corpus: str, object_id: str, settings: Settings) -> CorpusEntr
     raise HTTPException(404, f"no object {object_id!r} in corpus {corpus!r}")
 
 
-def _evaluate_grasps(entry: CorpusEntry, grasps: list[Grasp]) -> GraspsEvaluatePublic:
+def _evaluate_grasps(entry: CorpusEntry, grasps: list[Grasp], evaluator) -> GraspsEvaluatePublic:
     centers = np.array([[g.x, g.y, g.z] for g in grasps], float)
     phis = np.array([g.phi for g in grasps], float)
     if not (np.isfinite(centers).all() and np.isfinite(phis).all()):
         raise HTTPException(400, "grasp poses must be finite")
     # The grasps a client names are all labelled with the full protocol: no fill-in budget,
     # all noisy trials (their metrics are returned too).
-    params = JobParams(fill_in_budget=0, sequential_trials=False)
+    params = JobParams.of(fill_in_budget=0, sequential_trials=False)
     try:
         store = grasps_metrics(entry, params, centers, phis)
     except MeshRejected as error:
         raise HTTPException(400, f"the object cannot be used: {error}") from error
-    decided = label_grasps(store, params)
+    decided = label_grasps(store, params, evaluator)
     return GraspsEvaluatePublic(
         **_public(decided),
         metrics={name: _nullable(values) for name, values in store.values.items()},

@@ -11,15 +11,15 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, Header, HTTPException, Query, Request, status
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
-from gmd.evaluator.decision import PROVISIONAL
 from gmd.schema.files import redact_paths
 from gmd.services.api.deps import SettingsDep, StoreDep, require_token
 from gmd.services.api.models import JobCreate, JobPublic, JobsPublic, Message
-from gmd.services.coordinator import describe_evaluator, submit_job
+from gmd.services.coordinator import job_evaluator, submit_job
 from gmd.services.settings import Settings
 from gmd.services.store import FINISHED, JobStore
 from gmd.workers.corpus import CorpusError, locate_corpus, open_corpus
-from gmd.workers.pipeline import DEFAULT_EVALUATOR, JobParams
+from gmd.workers.job import JobSpec
+from gmd.workers.params import JobParams
 
 EVENT_POLL_SECONDS = 0.5
 
@@ -71,27 +71,12 @@ def _create_job(body: JobCreate, store: JobStore, settings: Settings, client: st
             429, f"at most {budget.max_queued_per_client} queued or running jobs per client"
         )
     root = settings.data_root.resolve()
-    registry = root / "evaluators"
     try:
         locate_corpus(body.corpus, root)
-        params = JobParams.from_options(
-            gripper=body.gripper,
-            grid_step=body.grid_step,
-            angles=body.angles,
-            views=body.views,
-            image_size=body.image_size,
-            seed=body.seed,
-            shard_size=body.shard_size,
-            evaluator=body.evaluator,
-            fill_in_budget=body.fill_in_budget,
-        )
-        if body.evaluator not in (DEFAULT_EVALUATOR, PROVISIONAL):
-            if not (registry / body.evaluator).is_dir():
-                raise LookupError(
-                    f"no evaluator named {body.evaluator!r}: jobs name 'default', "
-                    "'provisional' or one the operator registered (gmd evaluator install)"
-                )
-        describe_evaluator(body.evaluator, registry)
+        params = JobParams(JobSpec.parse(body.model_dump(exclude={"corpus"})))
+        # Loaded and verified now, so that a job naming a missing or broken evaluator is
+        # refused here rather than failing in the coordinator.
+        job_evaluator(params, root / "evaluators")
         entries = open_corpus(body.corpus, root)
         wanted = len(entries) if body.limit is None else min(body.limit, len(entries))
         if wanted > budget.max_objects:
@@ -101,9 +86,7 @@ def _create_job(body: JobCreate, store: JobStore, settings: Settings, client: st
             )
         dataset = root / "datasets" / uuid.uuid4().hex
         # The corpus is stored by its name under the data root, as the client gave it.
-        job_id = submit_job(
-            store, body.corpus, str(dataset), params, body.limit, root, submitter=client
-        )
+        job_id = submit_job(store, body.corpus, str(dataset), params, root, submitter=client)
     except (CorpusError, ValueError, FileNotFoundError, LookupError) as error:
         raise HTTPException(400, redact_paths(str(error))) from error
     return job_public(store, store.job(job_id))
