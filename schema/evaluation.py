@@ -10,6 +10,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+import shapely
 
 from gmd.schema.conventions import grasp_corners
 
@@ -91,8 +92,6 @@ def rectangle_iou(a_corners: np.ndarray, b_corners: np.ndarray) -> np.ndarray:
     iou : (...) float64 in [0, 1], the broadcast leading shape; 0 where both areas are 0.
         Higher is more overlap.
     """
-    import shapely
-
     a = shapely.polygons(np.asarray(a_corners, np.float64))
     b = shapely.polygons(np.asarray(b_corners, np.float64))
     intersection = shapely.area(shapely.intersection(a, b))

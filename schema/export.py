@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from PIL import Image
 
 from gmd.schema.files import staged
 from gmd.schema.grasps import PlanarGrasps
@@ -198,16 +199,12 @@ def safe_folder(object_id: str) -> str:
 
 
 def _write_depth(path: Path, depth: np.ndarray) -> None:
-    from PIL import Image
-
     # A float32 array gives Pillow's mode 'F': a 32-bit IEEE float TIFF, which imageio (what
     # GR-ConvNet reads with) and tifffile both return as float32.
     Image.fromarray(np.ascontiguousarray(depth, np.float32)).save(path)
 
 
 def _write_png(path: Path, pixels: np.ndarray) -> None:
-    from PIL import Image
-
     Image.fromarray(np.ascontiguousarray(pixels, np.uint8)).save(path)
 
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from functools import cached_property
 from typing import Any
 
+import fsspec
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -53,8 +54,6 @@ class Dataset:
     """
 
     def __init__(self, url: str, storage_options: dict[str, Any] | None = None):
-        import fsspec
-
         self.url = str(url).rstrip("/")
         self.storage_options = storage_options or {}
         self.fs, self.root = fsspec.core.url_to_fs(self.url, **self.storage_options)

@@ -20,8 +20,8 @@ from pathlib import Path
 
 from gmd.services import evaluator_cli
 from gmd.services.bench import commands as bench_commands
-from gmd.services.job_options import add_job_options, spec_from_args
-from gmd.services.raytasks import result_stream
+from gmd.services.job_options import add_job_options, corpus_spec, spec_from_args
+from gmd.services.output import result_stream
 from gmd.services.settings import Settings, load_settings
 
 DEFAULT_OUT = "gmd-dataset"
@@ -101,7 +101,7 @@ def _serve_parser(commands) -> None:
 def _cmd_serve(args) -> int:
     import uvicorn
 
-    from gmd.services.api import create_app
+    from gmd.services.api.main import create_app
 
     settings = load_settings(args.config)  # fails here, with its message, if invalid
     settings.check_api_token()
@@ -130,13 +130,6 @@ def _cmd_pull(args) -> int:
     return 0
 
 
-def corpus_spec(args) -> str:
-    """The corpus a command names: ``"demo"`` for ``--demo``, else its CORPUS argument."""
-    if args.demo == bool(args.corpus):
-        raise ValueError("give a CORPUS path or --demo (one of them)")
-    return "demo" if args.demo else args.corpus
-
-
 def _store(settings: Settings, url: str | None):
     from gmd.services.store import JobStore
 
@@ -146,7 +139,7 @@ def _store(settings: Settings, url: str | None):
 
 
 def _cmd_submit(args) -> int:
-    from gmd.services.coordinator import submit_job
+    from gmd.services.jobs import submit_job
     from gmd.workers.corpus import locate_corpus
     from gmd.workers.params import JobParams
 

@@ -17,9 +17,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from gmd.evaluator.registry import Decider, evaluator_record, load_evaluator
+import ray
+
 from gmd.schema.shards import ObjectOutcome, ShardCounts, ShardSummary
 from gmd.schema.writer import commit_shard, create_dataset, read_manifest, remove_stale_temps
+from gmd.services.jobs import job_corpus, job_evaluator, stored_params
 from gmd.services.raytasks import (
     BoundedTasks,
     TaskTimedOut,
@@ -28,7 +30,7 @@ from gmd.services.raytasks import (
     init_ray,
 )
 from gmd.services.store import JobStore
-from gmd.workers.corpus import CorpusEntry, open_corpus
+from gmd.workers.corpus import CorpusEntry
 from gmd.workers.params import JobParams
 from gmd.workers.pipeline import process_shard
 
@@ -135,14 +137,6 @@ def shard_plan(entries: list[CorpusEntry], shard_size: int) -> list[tuple[str, l
     return plan
 
 
-def job_evaluator(params: JobParams, registry: Path | None = None) -> tuple[dict, Decider]:
-    """The evaluator a job labels with, loaded afresh and verified, and what the dataset
-    records of it (``gmd.evaluator.registry``)."""
-    name = params.spec.evaluator
-    decider = load_evaluator(name, registry, params.gripper.friction)
-    return evaluator_record(name, decider, registry), decider
-
-
 def run_job(
     entries: list[CorpusEntry],
     out: str | os.PathLike,
@@ -166,8 +160,6 @@ def run_job(
     shard failed with the reason. ``still_ours`` (the coordinator's lease) is asked before
     each commit; when it says no, the job stops and another coordinator finishes it.
     """
-    import ray
-
     out = Path(out).resolve()
     evaluator, decider = job_evaluator(params, registry)
     job = {
@@ -262,34 +254,6 @@ def run_job(
     return progress
 
 
-def submit_job(
-    store: JobStore,
-    corpus: str,
-    dataset: str,
-    params: JobParams,
-    data_root: Path | None = None,
-    submitter: str | None = None,
-) -> str:
-    """Queue a job for a coordinator; returns its id.
-
-    ``corpus`` is ``"demo"``, a path relative to ``data_root`` (what the API stores), or an
-    absolute path (an operator's ``gmd submit``); see ``job_corpus``. The job's objects are
-    the first ``params.spec.limit`` of it.
-    """
-    entries = job_corpus(corpus, data_root, params.spec.limit)
-    payload = {"job": params.to_dict()}
-    dataset = str(Path(dataset).resolve())
-    return store.create_job(corpus, dataset, payload, len(entries), submitter).id
-
-
-def job_corpus(corpus: str, data_root: Path | None, limit: int | None) -> list[CorpusEntry]:
-    """The objects of a stored job's corpus: a relative name is looked up under the data
-    root (and may not leave it); an absolute path, which only an operator's own command
-    stores, is taken as it is."""
-    root = None if data_root is None or Path(corpus).is_absolute() else data_root
-    return open_corpus(corpus, root, limit)
-
-
 class Lease:
     """A coordinator's hold on a running job, renewed from a background thread.
 
@@ -361,14 +325,6 @@ def serve_jobs(
         with Lease(store, job.id, coordinator_id, lease_seconds) as lease:
             _run_stored(store, job, workers, address, cache_dir, data_root, lease)
         ran += 1
-
-
-def stored_params(payload: dict[str, Any]) -> JobParams:
-    """A stored job's parameters; a job queued before the spec kept its limit beside them."""
-    params = JobParams.from_dict(payload["job"])
-    if payload.get("limit") is not None and params.spec.limit is None:
-        params = params.with_options(limit=payload["limit"])
-    return params
 
 
 def _run_stored(store: JobStore, job, workers, address, cache_dir, data_root, lease) -> None:

@@ -7,7 +7,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from gmd.services.job_options import add_job_options, spec_from_args
+from gmd.services.job_options import add_job_options, corpus_spec, spec_from_args
 
 
 def register(commands) -> None:
@@ -122,8 +122,7 @@ def _training_options(parser) -> None:
 
 def _cmd_reference(args) -> int:
     from gmd.evaluator.decision import PROVISIONAL
-    from gmd.services.cli import corpus_spec
-    from gmd.services.raytasks import result_stream
+    from gmd.services.output import result_stream
     from gmd.services.reference_set import build_reference
     from gmd.services.settings import load_settings
     from gmd.workers.corpus import open_corpus

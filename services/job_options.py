@@ -4,6 +4,7 @@ Each field of the spec becomes an option (``grid_step`` is ``--grid-step``) with
 type, default, choices and description; the values come back as a validated ``JobSpec``.
 ``gmd run`` and ``gmd submit`` take every option; the benchmarks and the reference-set
 builder take the ones they vary, with defaults of their own where they differ.
+``corpus_spec`` reads the corpus those commands name.
 """
 
 from __future__ import annotations
@@ -74,3 +75,10 @@ def spec_from_args(args: argparse.Namespace, **overrides: Any) -> JobSpec:
     """
     values = {name: getattr(args, name) for name in getattr(args, _ADDED)}
     return JobSpec.parse({**values, **overrides})
+
+
+def corpus_spec(args) -> str:
+    """The corpus a command names: ``"demo"`` for ``--demo``, else its CORPUS argument."""
+    if args.demo == bool(args.corpus):
+        raise ValueError("give a CORPUS path or --demo (one of them)")
+    return "demo" if args.demo else args.corpus

@@ -8,15 +8,15 @@ that runs past its timeout is cancelled and reported, so one object cannot stall
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import os
-import sys
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
+
+import ray
 
 T = TypeVar("T")
 
@@ -25,17 +25,6 @@ LOCAL_OBJECT_STORE_BYTES = 256 * 1024 * 1024
 # Joining a cluster: a loaded head can fail to start the Ray client's server for a new
 # driver ("Initialization failure from server"); the next try usually finds it ready.
 CONNECT_ATTEMPTS, CONNECT_BACKOFF_SECONDS = 4, 5.0
-
-
-@contextlib.contextmanager
-def result_stream():
-    """The real stdout, for the command's JSON result, while everything else printed meanwhile
-    goes to stderr. Ray's driver prints its cluster's error messages (a worker that died and
-    whose task was retried, say) to stdout whatever ``log_to_driver`` says, and a caller that
-    parses the result would read them first."""
-    result = sys.stdout
-    with contextlib.redirect_stdout(sys.stderr):
-        yield result
 
 
 def with_retries(
@@ -66,8 +55,6 @@ def init_ray(workers: int | None, address: str | None) -> None:
     outlives a dead cluster) is followed. A cluster has its own CPUs, so ``workers`` and
     ``address`` do not go together.
     """
-    import ray
-
     if ray.is_initialized():
         return
     if address:
@@ -95,15 +82,11 @@ def fetch_once(ref: Any) -> Any:
     inside a tuple instead, the ref reaches the task as it is and this keeps its value for
     the tasks after; the last value asked for is kept (a worker serves one job at a time).
     """
-    import ray
-
     return ray.get(ref)
 
 
 def default_in_flight() -> int:
     """Two tasks per CPU of the cluster: one running, one ready to start."""
-    import ray
-
     return 2 * max(1, int(ray.cluster_resources().get("CPU", 1)))
 
 
@@ -162,8 +145,6 @@ class BoundedTasks(Generic[T]):
 
     def cancel(self) -> None:
         """Cancel what is in flight and forget what waits."""
-        import ray
-
         for ref in self._in_flight:
             ray.cancel(ref, force=True)
         self._in_flight.clear()
@@ -176,8 +157,6 @@ class BoundedTasks(Generic[T]):
         Items put while iterating (retries) are run too. When ``stop`` returns True the
         tasks in flight are cancelled and iteration ends.
         """
-        import ray
-
         while self:
             if stop is not None and stop():
                 self.cancel()

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import ray
 
 from gmd.evaluator.expert_set import (
     NEGATIVE_RULE,
@@ -41,8 +42,6 @@ def build_reference(
     One Ray task per object, at most two per CPU in flight, collected with ``ray.wait``.
     A failed object is reported and left out; the set is written once, atomically.
     """
-    import ray
-
     init_ray(workers, address)
     task = ray.remote(num_cpus=1, max_retries=LOST_WORKER_RETRIES)(reference_object)
     params_ref = ray.put(params)

@@ -17,6 +17,7 @@ import yaml
 from pydantic import BaseModel, Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from gmd.services.api.ratelimit import parse_rate
 from gmd.workers.preparation import default_cache_root
 
 MIN_TOKEN_LENGTH = 32  # characters of the API's bearer token (openssl rand -hex 32 gives 64)
@@ -63,8 +64,6 @@ class ApiSettings(BaseModel):
     @field_validator("rate_limit", "write_rate_limit")
     @classmethod
     def _rate(cls, value: str) -> str:
-        from gmd.services.api.ratelimit import parse_rate
-
         parse_rate(value)
         return value
 

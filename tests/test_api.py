@@ -8,7 +8,7 @@ from fastapi.testclient import TestClient
 
 from gmd.schema import open_dataset
 from gmd.schema.metrics import METRIC_NAMES
-from gmd.services.api import create_app
+from gmd.services.api.main import create_app
 from gmd.services.settings import Settings, load_settings
 
 from .helpers import QUICK_JOB, service_settings

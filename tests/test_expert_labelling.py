@@ -13,7 +13,7 @@ from PIL import Image
 
 from gmd.evaluator.expert_set import expert_metrics, read_expert_set
 from gmd.evaluator.model import Evaluator, default_evaluator_path
-from gmd.services.api import create_app
+from gmd.services.api.main import create_app
 from gmd.services.cli import main
 from gmd.services.pools import (
     REFERENCE_POOL,

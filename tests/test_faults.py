@@ -18,7 +18,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gmd.services.coordinator import submit_job
+from gmd.services.jobs import submit_job
 from gmd.services.store import JobStore, sqlite_url
 from gmd.workers.params import JobParams
 

@@ -8,7 +8,7 @@ import schemathesis
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, given, settings
 
-from gmd.services.api import create_app
+from gmd.services.api.main import create_app
 from gmd.services.settings import ApiSettings, Settings
 
 from .helpers import service_settings

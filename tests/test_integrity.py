@@ -11,7 +11,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from gmd.schema import open_dataset
-from gmd.services.api import create_app
+from gmd.services.api.main import create_app
 from gmd.services.cli import main
 from gmd.services.coordinator import serve_jobs
 from gmd.services.store import JobStore

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from gmd.services.api import create_app
+from gmd.services.api.main import create_app
 from gmd.services.settings import ApiSettings, Settings
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -67,7 +67,7 @@ def test_the_openapi_schema_is_the_published_one():
     """Paths, operation ids and models as published (tests/data/openapi-v1.json). A change
     to the API is deliberate: regenerate the file with
 
-        python -c "import json; from gmd.services.api import create_app; \\
+        python -c "import json; from gmd.services.api.main import create_app; \\
         from gmd.services.settings import Settings, ApiSettings; \\
         print(json.dumps(create_app(Settings(api=ApiSettings(dev_mode=True))).openapi(), \\
         indent=1, sort_keys=True))" > tests/data/openapi-v1.json

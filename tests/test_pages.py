@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from gmd.evaluator.expert_set import default_reference_path
-from gmd.services.api import create_app
+from gmd.services.api.main import create_app
 from gmd.services.store import JobStore
 
 from .helpers import box_on_table, service_settings

@@ -29,7 +29,7 @@ from gmd.evaluator.model import (
     skops_types,
 )
 from gmd.schema.files import sha256_file
-from gmd.services.api import create_app
+from gmd.services.api.main import create_app
 from gmd.services.coordinator import serve_jobs
 from gmd.services.settings import ApiSettings
 from gmd.services.store import JobStore

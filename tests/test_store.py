@@ -191,7 +191,8 @@ def test_a_held_job_is_taken_over_only_when_its_lease_has_run_out(store):
 
 def test_the_coordinator_runs_queued_jobs_and_records_every_shard(ray_session, store, tmp_path):
     from gmd.schema import open_dataset
-    from gmd.services.coordinator import serve_jobs, submit_job
+    from gmd.services.coordinator import serve_jobs
+    from gmd.services.jobs import submit_job
 
     params = tiny_job(0.03, 4)
     good = submit_job(store, "demo", str(tmp_path / "good"), params.with_options(limit=2))
@@ -261,7 +262,8 @@ def test_cancelling_a_running_job_stops_it_and_keeps_what_was_committed(
     import json
     import time
 
-    from gmd.services.coordinator import serve_jobs, submit_job
+    from gmd.services.coordinator import serve_jobs
+    from gmd.services.jobs import submit_job
 
     params = tiny_job(0.02, 6)
     job_id = submit_job(store, "demo", str(tmp_path / "data"), params.with_options(limit=12))

@@ -8,7 +8,7 @@ import zipfile
 import pytest
 from fastapi.testclient import TestClient
 
-from gmd.services.api import create_app
+from gmd.services.api.main import create_app
 
 from .helpers import box_on_table, service_settings
 

@@ -8,6 +8,7 @@ without colour textures, which the corpus meshes mostly lack.
 from __future__ import annotations
 
 import numpy as np
+from PIL import Image, ImageDraw
 
 from gmd.schema.conventions import project_points
 from gmd.workers.gripper import GripperSpec
@@ -121,8 +122,6 @@ def candidate_views(
     gripper : the gripper whose open jaws are drawn
     renderer : a ``DepthRenderer`` of ``size`` x ``size`` used from this thread
     """
-    from PIL import Image, ImageDraw
-
     center = np.asarray(center, np.float64)
     target = np.array([center[0], center[1], max(center[2], mesh.bounds[1, 2] / 2)])
     cameras = candidate_cameras(target, phi, size)

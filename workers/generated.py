@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
 KINDS = ("adversarial",)
 # Difficulty classes, easiest first; each object of an adversarial corpus takes one, in turn.
@@ -42,8 +43,6 @@ class GeneratedObject:
 
 
 def _primitive(rng: np.random.Generator, scale: float):
-    import trimesh
-
     kind = rng.choice(["box", "cylinder", "sphere", "cone"])
     if kind == "box":
         return trimesh.creation.box(rng.uniform(0.3, 1.0, 3) * scale)
@@ -59,8 +58,6 @@ def _primitive(rng: np.random.Generator, scale: float):
 
 
 def _placed(mesh, rng: np.random.Generator, offset: float):
-    import trimesh
-
     mesh = mesh.copy()
     mesh.apply_transform(trimesh.transformations.random_rotation_matrix(rng.random(3)))
     direction = rng.normal(size=3)
@@ -69,15 +66,11 @@ def _placed(mesh, rng: np.random.Generator, offset: float):
 
 
 def _union(meshes):
-    import trimesh
-
     return trimesh.boolean.union(meshes, engine="manifold")
 
 
 def _body(recipe: str, rng: np.random.Generator):
     """The recipe's body, about 0.1 m across, and the radius at which bumps may sit."""
-    import trimesh
-
     if recipe == "blob":
         return _primitive(rng, 0.08), 0.02
     if recipe == "handled":
@@ -106,8 +99,6 @@ def _body(recipe: str, rng: np.random.Generator):
 def adversarial_objects(count: int, seed: int) -> list[GeneratedObject]:
     """``count`` objects: recipes and complexities in turn (every recipe with every
     complexity once per 20 objects), shapes drawn from ``np.random.default_rng(seed)``."""
-    import trimesh
-
     if count < 1:
         raise ValueError("count must be at least 1")
     rng = np.random.default_rng(seed)

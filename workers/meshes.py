@@ -12,7 +12,10 @@ import struct
 from dataclasses import dataclass
 from pathlib import Path
 
+import defusedxml.ElementTree as SafeET
 import numpy as np
+import trimesh
+from defusedxml import DefusedXmlException
 
 MESH_SUFFIXES = (".obj", ".stl", ".ply", ".glb", ".gltf", ".off")
 CORPUS_SUFFIXES = (*MESH_SUFFIXES, ".urdf")
@@ -39,9 +42,6 @@ class LoadLimits:
 def parse_urdf(path: Path):
     """The URDF's XML root. DOCTYPEs, entities and external references are refused: a URDF
     needs none, and entities could read other files or expand without bound."""
-    import defusedxml.ElementTree as SafeET
-    from defusedxml import DefusedXmlException
-
     try:
         return SafeET.parse(path, forbid_dtd=True).getroot()
     except DefusedXmlException as error:
@@ -112,8 +112,6 @@ def load_mesh(path: str | Path, limits: LoadLimits = LoadLimits()) -> LoadedMesh
         when the file is missing, unreadable, empty, non-finite, too large or too small,
         has too many faces, or has no volume.
     """
-    import trimesh
-
     path = Path(path)
     if not path.is_file():
         raise MeshRejected(f"file not found: {path.name}")

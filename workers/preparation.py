@@ -16,10 +16,13 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
+from gmd.schema.files import staged
 from gmd.workers.gripper import GripperSpec
 from gmd.workers.job import JOB_DEFAULTS
 from gmd.workers.meshes import LoadedMesh, MeshRejected
+from gmd.workers.physics import world_for
 
 CACHE_VERSION = "1"
 
@@ -81,8 +84,6 @@ def _cache_key(loaded: LoadedMesh, params: PrepareParams, gripper: GripperSpec) 
 
 def _resting_frame(mesh, params: PrepareParams, gripper: GripperSpec) -> tuple[np.ndarray, float]:
     """Rotation into the most probable stable pose and the scale to graspable size."""
-    import trimesh
-
     try:
         transforms, probabilities = trimesh.poses.compute_stable_poses(mesh, n_samples=1)
         rest = transforms[int(np.argmax(probabilities))]
@@ -139,11 +140,6 @@ def prepare_object(
     MeshRejected
         when the object cannot be made to rest on the table.
     """
-    import trimesh
-
-    from gmd.schema.files import staged
-    from gmd.workers.physics import world_for
-
     cache_dir = Path(cache_dir or default_cache_root()) / "prepared"
     entry = cache_dir / _cache_key(loaded, params, gripper)
     record_path = entry / "prepared.json"

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from functools import cache
 
 import numpy as np
+import trimesh
 
 from gmd.workers.job import JOB_DEFAULTS
 
@@ -124,8 +125,6 @@ class DepthRenderer:
         -------
         depth : (n, height, width) float32, metres along the camera z axis, 0 for no hit
         """
-        import trimesh
-
         pyrender = self.pyrender
         scene = pyrender.Scene()
         scene.add(pyrender.Mesh.from_trimesh(mesh, smooth=False))

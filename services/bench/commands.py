@@ -376,7 +376,7 @@ def _quality(args) -> int:
             "https://download.pytorch.org/whl/cpu)"
         )
     from gmd.services.bench.quality import QualityParams, bench_quality, format_table
-    from gmd.services.raytasks import result_stream
+    from gmd.services.output import result_stream
     from gmd.services.settings import load_settings
 
     params = QualityParams.quick() if args.quick else QualityParams()

@@ -20,7 +20,7 @@ import pybullet_data
 from gmd.schema import open_dataset
 from gmd.services.bench import machine
 from gmd.services.bench.pipeline import PAPER_CORPUS
-from gmd.services.coordinator import submit_job
+from gmd.services.jobs import submit_job
 from gmd.services.store import JobStore, sqlite_url
 from gmd.workers.params import JobParams
 

@@ -28,7 +28,7 @@ import pybullet_data
 from gmd.evaluator.registry import cached_evaluator
 from gmd.schema import open_dataset
 from gmd.services.bench import children_cpu_seconds, machine
-from gmd.services.coordinator import submit_job
+from gmd.services.jobs import submit_job
 from gmd.services.raytasks import LOCAL_OBJECT_STORE_BYTES
 from gmd.services.store import JobStore, sqlite_url
 from gmd.workers.corpus import CorpusEntry, discover_corpus

@@ -14,7 +14,7 @@ from fastapi.sse import EventSourceResponse, ServerSentEvent
 from gmd.schema.files import redact_paths
 from gmd.services.api.deps import SettingsDep, StoreDep, require_token
 from gmd.services.api.models import JobCreate, JobPublic, JobsPublic, Message
-from gmd.services.coordinator import job_evaluator, submit_job
+from gmd.services.jobs import job_evaluator, submit_job
 from gmd.services.settings import Settings
 from gmd.services.store import FINISHED, JobStore
 from gmd.workers.corpus import CorpusError, locate_corpus, open_corpus
