@@ -17,9 +17,9 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from gmd.schema.drawing import depth_to_gray
 from gmd.schema.files import staged
 from gmd.schema.grasps import PlanarGrasps
-from gmd.schema.preview import depth_to_gray
 from gmd.schema.reader import open_dataset
 
 FORMATS = ("jacquard", "cornell")

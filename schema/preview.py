@@ -1,7 +1,8 @@
-"""Previews of a dataset: images with their grasps drawn (one, or a grid), and per-dataset
-plots of label balance, grasps per object and metric distributions, as PNG files.
+"""Previews of a dataset as PNG files: images with their grasps drawn (one, or a grid), and
+the per-dataset plots of label balance, grasps per object and metric distributions.
 
-Images are drawn with Pillow; the plots need matplotlib, imported only where they are made.
+One image is drawn with Pillow by ``gmd.schema.drawing``; the plots' numbers and figures are
+``gmd.schema.dataset_plots``'s, and need matplotlib, imported only where they are written.
 """
 
 from __future__ import annotations
@@ -12,70 +13,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.compute as pc
 
-from gmd.schema.conventions import grasp_corners
-from gmd.schema.metrics import METRIC_NAMES, METRIC_SPECS
+from gmd.schema.dataset_plots import plot_label_balance, plot_metrics, plot_objects, summarise
+from gmd.schema.drawing import draw_record
 from gmd.schema.reader import Dataset, ImageRecord, ShardImages, open_dataset
-from gmd.schema.tables import DECISION_STAGES
-
-POSITIVE = (40, 200, 60)
-NEGATIVE = (220, 40, 40)
-
-
-def depth_to_gray(depth: np.ndarray) -> np.ndarray:
-    """(h, w) uint8 of height above the table: the table dark, the object bright.
-
-    The table is the plane fitted to the image border's depth (the object is in the middle),
-    so a tilted camera's depth gradient does not drown the object.
-    """
-    valid = depth > 0
-    if not valid.any():
-        return np.zeros(depth.shape, np.uint8)
-    rows, cols = np.indices(depth.shape)
-    border = valid & (
-        (rows < 10) | (cols < 10) | (rows >= depth.shape[0] - 10) | (cols >= depth.shape[1] - 10)
-    )
-    if border.sum() >= 3:
-        design = np.column_stack([cols[border], rows[border], np.ones(border.sum())])
-        plane, *_ = np.linalg.lstsq(design, depth[border], rcond=None)
-        table = plane[0] * cols + plane[1] * rows + plane[2]
-    else:
-        table = np.full(depth.shape, depth[valid].max())
-    height = np.where(valid, table - depth, 0.0)
-    top = max(float(np.percentile(height[valid], 99.9)), 1e-3)
-    gray = (np.clip(height / top, 0, 1) * 205 + 50).astype(np.uint8)
-    gray[~valid] = 0
-    return gray
-
-
-def draw_record(record: ImageRecord, max_grasps: int = 25, seed: int = 0):
-    """A PIL image of ``record`` with up to ``max_grasps`` grasps of each label drawn."""
-    from PIL import Image, ImageDraw
-
-    image = Image.fromarray(depth_to_gray(record.depth)).convert("RGB")
-    draw = ImageDraw.Draw(image)
-    table = record.grasps
-    labels = table.column("label").to_numpy()
-    rng = np.random.default_rng(seed)
-    # Negatives first, so positives stay visible on top.
-    for label, color in ((0, NEGATIVE), (1, POSITIVE)):
-        rows = np.flatnonzero(labels == label)
-        if len(rows) > max_grasps:
-            rows = np.sort(rng.choice(rows, max_grasps, replace=False))
-        if not len(rows):
-            continue
-        cols = {
-            k: table.column(k).to_numpy()[rows] for k in ("u", "v", "angle", "width_px", "jaw_px")
-        }
-        corners = grasp_corners(
-            cols["u"], cols["v"], cols["angle"], cols["width_px"], cols["jaw_px"]
-        )
-        for rectangle in corners:
-            points = [tuple(p) for p in rectangle]
-            draw.line([*points, points[0]], fill=color, width=2)
-    return image
 
 
 def _open(dataset: Dataset | str | Path) -> Dataset:
@@ -303,86 +244,7 @@ def _fit(draw, text: str, font, width: int) -> str:
     return "..." + text
 
 
-# Above this many objects one bar per object is unreadable: plot their distribution instead.
-MAX_OBJECT_BARS = 60
 PLOT_FILES = ("label_balance.png", "grasps_per_object.png", "metric_distributions.png")
-
-
-def _distinct_grasps(table: pa.Table) -> pa.Table:
-    """One row per grasp: grasps.parquet has one per (image, grasp)."""
-    # Every grasp is repeated once per image of its object with the same world, label and
-    # metric columns; counted by row it would weigh n_views times (and objects with more
-    # views more). The first row of each (object_id, candidate_id) stands for the grasp.
-    rows = table.append_column("_row", pa.array(np.arange(table.num_rows, dtype=np.int64)))
-    first = rows.group_by(["object_id", "candidate_id"], use_threads=False).aggregate(
-        [("_row", "min")]
-    )
-    return table.take(np.sort(first.column("_row_min").to_numpy()))
-
-
-def _summarise(ds: Dataset) -> tuple[dict[str, Any], pa.Table]:
-    rows = ds.grasps()
-    grasps = _distinct_grasps(rows)
-    labels = grasps.column("label").to_numpy()
-    stages = pc.cast(grasps.column("stage"), pa.string()).to_numpy(zero_copy_only=False)
-    present = set(stages.tolist())
-    order = [s for s in DECISION_STAGES if s in present] + sorted(present - set(DECISION_STAGES))
-    objects = ds.objects()
-    object_ids = objects.column("object_id").to_pylist()
-    # Counted by bincount over object rows, not by a mask per object: a corpus has
-    # thousands of objects and a dataset millions of grasps.
-    grasp_rows = pc.fill_null(
-        pc.index_in(grasps.column("object_id"), value_set=objects.column("object_id")), -1
-    ).to_numpy()
-    known = grasp_rows >= 0
-    positives = np.bincount(grasp_rows[known & (labels == 1)], minlength=len(object_ids))
-    negatives = np.bincount(grasp_rows[known & (labels == 0)], minlength=len(object_ids))
-    per_object = [
-        {
-            "object_id": object_id,
-            "shard_id": shard_id,
-            "status": status,
-            "positives": int(positives[k]),
-            "negatives": int(negatives[k]),
-        }
-        for k, (object_id, shard_id, status) in enumerate(
-            zip(
-                object_ids,
-                objects.column("shard_id").to_pylist(),
-                objects.column("status").to_pylist(),
-                strict=True,
-            )
-        )
-    ]
-    metrics, skipped = {}, []
-    for name in METRIC_NAMES:
-        values = grasps.column(name).to_numpy(zero_copy_only=False).astype(np.float64)
-        finite = np.isfinite(values)  # nulls arrive as NaN
-        if not finite.any():
-            skipped.append(name)
-            continue
-        metrics[name] = {
-            "unit": METRIC_SPECS[name].unit,
-            "positives": int((finite & (labels == 1)).sum()),
-            "negatives": int((finite & (labels == 0)).sum()),
-        }
-    summary = {
-        "grasp_rows": rows.num_rows,
-        "grasps": int(len(labels)),
-        "positives": int((labels == 1).sum()),
-        "negatives": int((labels == 0).sum()),
-        "stages": {
-            stage: {
-                "positives": int(((stages == stage) & (labels == 1)).sum()),
-                "negatives": int(((stages == stage) & (labels == 0)).sum()),
-            }
-            for stage in order
-        },
-        "objects": per_object,
-        "metrics": metrics,
-        "skipped_metrics": skipped,
-    }
-    return summary, grasps
 
 
 def dataset_summary(dataset: Dataset | str) -> dict[str, Any]:
@@ -404,7 +266,7 @@ def dataset_summary(dataset: Dataset | str) -> dict[str, Any]:
         of finite values per label, for every metric with at least one
         ``skipped_metrics`` : the metrics with no value at all, in registry order
     """
-    return _summarise(_open(dataset))[0]
+    return summarise(_open(dataset))[0]
 
 
 def plot_dataset(dataset: Dataset | str, out_dir: Path | str) -> list[Path]:
@@ -434,13 +296,13 @@ def plot_dataset(dataset: Dataset | str, out_dir: Path | str) -> list[Path]:
             "gmd preview plots need matplotlib: pip install matplotlib"
         ) from error
     ds = _open(dataset)
-    summary, grasps = _summarise(ds)
+    summary, grasps = summarise(ds)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     figures = (
-        _plot_label_balance(Figure(), summary),
-        _plot_objects(Figure(), summary),
-        _plot_metrics(Figure(), summary, grasps),
+        plot_label_balance(Figure(), summary),
+        plot_objects(Figure(), summary),
+        plot_metrics(Figure(), summary, grasps),
     )
     paths = []
     for name, figure in zip(PLOT_FILES, figures, strict=True):
@@ -450,130 +312,3 @@ def plot_dataset(dataset: Dataset | str, out_dir: Path | str) -> list[Path]:
         figure.savefig(out_dir / name, dpi=100)
         paths.append(out_dir / name)
     return paths
-
-
-def _rgb(color: tuple[int, int, int]) -> tuple[float, ...]:
-    return tuple(c / 255 for c in color)
-
-
-def _plot_label_balance(figure, summary: dict[str, Any]):
-    groups = {"all": summary, **summary["stages"]}
-    figure.set_size_inches(max(4.0, 1.6 * len(groups) + 1.5), 3.8)
-    ax = figure.add_subplot()
-    x = np.arange(len(groups))
-    for offset, key, color in ((-0.2, "positives", POSITIVE), (0.2, "negatives", NEGATIVE)):
-        bars = ax.bar(
-            x + offset, [g[key] for g in groups.values()], 0.4, color=_rgb(color), label=key
-        )
-        ax.bar_label(bars, fontsize=8)
-    ax.set_xticks(x, [f"{name}\nstage" if name != "all" else name for name in groups])
-    ax.set_ylabel("grasps")
-    ax.set_title(
-        f"label balance: {summary['grasps']} distinct grasps ({summary['grasp_rows']} rows)"
-    )
-    ax.legend(frameon=False)
-    ax.margins(y=0.12)
-    figure.tight_layout()
-    return figure
-
-
-def _plot_objects(figure, summary: dict[str, Any]):
-    objects = summary["objects"]
-    failed = sum(o["status"] != "ok" for o in objects)
-    empty = sum(o["positives"] + o["negatives"] == 0 for o in objects)
-    title = f"grasps per object: {len(objects)} objects, {failed} failed, {empty} with no grasps"
-    positives = np.array([o["positives"] for o in objects])
-    negatives = np.array([o["negatives"] for o in objects])
-    if len(objects) <= MAX_OBJECT_BARS:
-        figure.set_size_inches(7.5, max(2.5, 0.28 * len(objects) + 1.3))
-        ax = figure.add_subplot()
-        y = np.arange(len(objects))
-        ax.barh(y - 0.2, positives, 0.4, color=_rgb(POSITIVE), label="positives")
-        ax.barh(y + 0.2, negatives, 0.4, color=_rgb(NEGATIVE), label="negatives")
-        names = [o["object_id"] + (" (failed)" if o["status"] != "ok" else "") for o in objects]
-        ax.set_yticks(y, names, fontsize=7)
-        ax.invert_yaxis()  # dataset order, top to bottom
-        ax.set_xlabel("grasps")
-    else:
-        figure.set_size_inches(7.5, 4.0)
-        ax = figure.add_subplot()
-        edges = np.histogram_bin_edges(np.concatenate([positives, negatives]), bins=30)
-        for counts, key, color in (
-            (positives, "positives", POSITIVE),
-            (negatives, "negatives", NEGATIVE),
-        ):
-            ax.hist(counts, edges, color=_rgb(color), alpha=0.5, label=key)
-        ax.set_xlabel("grasps of one object")
-        ax.set_ylabel("objects")
-    ax.set_title(title, fontsize=10)
-    ax.legend(frameon=False, fontsize=8)
-    figure.tight_layout()
-    return figure
-
-
-def _bin_edges(values: np.ndarray) -> tuple[np.ndarray, bool]:
-    """Shared histogram edges for one metric, and whether outliers were clipped into them.
-
-    Few integer values (0/1 flags, contact counts, shake levels) get one bin per integer;
-    others 30 bins over their range, or over the 0.5-99.5th percentiles where the full range
-    is more than three times wider, so that a few extreme values do not squeeze everything
-    else into one bar.
-    """
-    unique = np.unique(values)
-    if len(unique) <= 12 and np.all(unique == np.round(unique)):
-        return np.arange(unique[0] - 0.5, unique[-1] + 1.0), False
-    if unique[-1] <= unique[0]:
-        return np.array([unique[0] - 0.5, unique[0] + 0.5]), False
-    low, high = np.percentile(values, [0.5, 99.5])
-    if high > low and unique[-1] - unique[0] > 3 * (high - low):
-        return np.linspace(low, high, 31), True
-    return np.linspace(unique[0], unique[-1], 31), False
-
-
-def _plot_metrics(figure, summary: dict[str, Any], grasps: pa.Table):
-    names = list(summary["metrics"])
-    skipped = summary["skipped_metrics"]
-    columns = 6
-    rows = max(1, math.ceil(len(names) / columns))
-    figure.set_size_inches(2.6 * columns, 2.1 * rows + 1.1)
-    labels = grasps.column("label").to_numpy()
-    for k, name in enumerate(names):
-        ax = figure.add_subplot(rows, columns, k + 1)
-        values = grasps.column(name).to_numpy(zero_copy_only=False).astype(np.float64)
-        finite = np.isfinite(values)
-        edges, clipped = _bin_edges(values[finite])
-        for label, key, color in ((1, "positives", POSITIVE), (0, "negatives", NEGATIVE)):
-            mine = values[finite & (labels == label)]
-            if not len(mine):
-                continue
-            # Each label normalised to its own values: coarse negatives often lack a
-            # metric, so raw counts would compare the pipeline, not the grasps.
-            # One filled outline per histogram, not a rectangle per bar: 36 panels of
-            # bars took seconds to lay out and draw.
-            ax.hist(
-                np.clip(mine, edges[0], edges[-1]),
-                edges,
-                weights=np.full(len(mine), 1 / len(mine)),
-                histtype="stepfilled",
-                color=_rgb(color),
-                alpha=0.5,
-                label=f"{key[:3]} n={len(mine)}",
-            )
-        unit = METRIC_SPECS[name].unit
-        ax.set_title(f"{name} [{unit}]" + (" *" if clipped else ""), fontsize=8)
-        ax.tick_params(labelsize=6)
-        ax.legend(fontsize=5, frameon=False)
-    figure.suptitle(
-        "metric distributions, positives (green) against negatives (red): distinct grasps, "
-        "each label's histogram sums to 1; * = range clipped to the 0.5-99.5th percentiles",
-        fontsize=9,
-    )
-    note = "skipped, no values: " + ", ".join(skipped) if skipped else "no metric skipped"
-    figure.text(0.01, 0.005, note, fontsize=7, va="bottom", wrap=True)
-    # Fixed margins in inches rather than tight_layout, which measured every tick label of
-    # 36 panels (seconds); room for the title above and two lines of skipped names below.
-    height = figure.get_figheight()
-    figure.subplots_adjust(
-        left=0.03, right=0.99, bottom=0.75 / height, top=1 - 0.6 / height, wspace=0.3, hspace=0.75
-    )
-    return figure

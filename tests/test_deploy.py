@@ -1,6 +1,6 @@
 """Deployment files load, validate against their schemas, name the Ray version the lock
-pins, and keep DESIGN.md's security rules: non-root containers with limits, no secret in a
-manifest, Ray's ports reachable only from the pods that need them."""
+pins, and keep the security rules of docs/services.md: non-root containers with limits, no
+secret in a manifest, Ray's ports reachable only from the pods that need them."""
 
 import copy
 import re
@@ -14,8 +14,8 @@ import pytest
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
-# Schemas kept beside the repository (shared/schemas/README.md says where they come from).
-SCHEMAS = Path(__file__).resolve().parents[2] / "shared" / "schemas"
+# The KubeRay CRD, vendored (deploy/schemas/README.md says where it comes from).
+SCHEMAS = ROOT / "deploy" / "schemas"
 GiB = 1024**3
 
 
@@ -235,8 +235,6 @@ def _closed(schema):
 
 def _raycluster_validator(cluster):
     path = SCHEMAS / "ray.io_rayclusters.yaml"
-    if not path.exists():
-        pytest.skip(f"{path} is absent: the KubeRay CRD lives in shared/schemas beside the repo")
     # libyaml where PyYAML has it: the CRD is nearly 1 MB of YAML.
     crd = yaml.load(path.read_text(), Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
     group, _, version = cluster["apiVersion"].partition("/")

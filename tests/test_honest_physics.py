@@ -10,8 +10,9 @@ from gmd.workers.corpus import demo_corpus
 from gmd.workers.gripper import PRESETS, GripperSpec
 from gmd.workers.objects import object_metrics
 from gmd.workers.params import JobParams
-from gmd.workers.physics import TrialParams, world_for
+from gmd.workers.physics import world_for
 from gmd.workers.sampling import SamplingParams, grasp_height
+from gmd.workers.trials import TrialParams
 
 pytestmark = pytest.mark.physics
 

@@ -24,9 +24,9 @@ from gmd.services.api.models import JobCreate
 from gmd.services.cli import build_parser
 from gmd.workers.job import JOB_DEFAULTS, JobSpec, is_local_option
 from gmd.workers.params import JobParams
-from gmd.workers.physics import INVALID_REASONS, TrialCounts
 from gmd.workers.rendering import CameraParams
 from gmd.workers.sampling import SamplingParams
+from gmd.workers.trials import INVALID_REASONS, TrialCounts
 
 
 def _subcommand(name: str):

@@ -10,15 +10,8 @@ import pytest
 import trimesh
 
 from gmd.workers.gripper import GripperSpec
-from gmd.workers.judge import (
-    AttemptNoise,
-    Judge,
-    JudgeObject,
-    JudgeParams,
-    convex_parts,
-    judge_grasps,
-    judge_labels,
-)
+from gmd.workers.judge import JudgeObject, JudgeParams, convex_parts
+from gmd.workers.judge_attempts import AttemptNoise, Judge, judge_grasps, judge_labels
 
 # The static checks: no tugs or shakes, a slow lift (its peak acceleration 1.5 % of g), so
 # that holding is friction against weight alone.
@@ -135,9 +128,10 @@ def test_a_concave_object_is_decomposed_into_its_own_parts_and_cached(tmp_path):
 
 def test_the_judge_loads_nothing_of_the_metrics_or_pybullet():
     code = (
-        "import sys, gmd.workers.judge as j; import mujoco;"
-        "bad = [m for m in sys.modules if m.startswith(('pybullet', 'gmd.workers.metrics',"
-        " 'gmd.schema.metrics', 'gmd.workers.physics', 'gmd.evaluator'))]; print(bad)"
+        "import sys, gmd.workers.judge, gmd.workers.judge_attempts; import mujoco;"
+        "bad = [m for m in sys.modules if m.startswith(('pybullet', 'gmd.workers.metric',"
+        " 'gmd.schema.metrics', 'gmd.workers.physics', 'gmd.workers.trials',"
+        " 'gmd.workers.shake', 'gmd.evaluator'))]; print(bad)"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert done.stdout.strip() == "[]"

@@ -1,4 +1,5 @@
-"""The house rules: the import directions of DESIGN.md, and the API's published schema."""
+"""The house rules: the import directions of docs/architecture.md, and the API's published
+schema."""
 
 import json
 import shutil
@@ -44,6 +45,11 @@ def test_every_layer_imports_only_the_layers_below_it():
         # the judge reading the metrics, or running the PyBullet trials
         ("workers/judge.py", "from gmd.workers.metrics import MetricStore", "gmd.workers.metrics"),
         ("workers/judge.py", "import pybullet", "pybullet"),
+        (
+            "workers/judge_attempts.py",
+            "from gmd.workers.trials import TrialParams",
+            "gmd.workers.trials",
+        ),
     ],
 )
 def test_a_forbidden_import_breaks_a_contract(tmp_path, module, planted, reported):

@@ -16,9 +16,10 @@ from gmd.schema.metrics import (
 )
 from gmd.schema.tables import GRASPS_SCHEMA
 from gmd.workers.gripper import GripperSpec
-from gmd.workers.metrics import MetricStore, ObjectContext, documented_parameters, metrics_reference
-from gmd.workers.physics import TrialParams
+from gmd.workers.metric_context import ObjectContext
+from gmd.workers.metrics import MetricStore, documented_parameters, metrics_reference
 from gmd.workers.sampling import Candidates
+from gmd.workers.trials import TrialParams
 
 from .helpers import box_on_table
 

@@ -5,8 +5,9 @@ import pytest
 
 from gmd.workers.gripper import GripperSpec
 from gmd.workers.meshes import load_mesh
-from gmd.workers.physics import TRIAL_METRICS, world_for
+from gmd.workers.physics import world_for
 from gmd.workers.preparation import PrepareParams, object_density, prepare_object
+from gmd.workers.trials import TRIAL_METRICS
 
 SIZE = (0.04, 0.06, 0.05)
 

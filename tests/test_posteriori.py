@@ -7,7 +7,8 @@ import trimesh
 from gmd.schema.metrics import GROUP_SPECS, METRIC_NAMES, POSTERIORI_GROUPS
 from gmd.workers.gripper import GripperSpec
 from gmd.workers.meshes import load_mesh
-from gmd.workers.metrics import MetricStore, ObjectContext
+from gmd.workers.metric_context import ObjectContext
+from gmd.workers.metrics import MetricStore
 from gmd.workers.physics import world_for
 from gmd.workers.preparation import PrepareParams, prepare_object
 from gmd.workers.sampling import Candidates

@@ -13,16 +13,14 @@ import pyarrow.parquet as pq
 import pytest
 from PIL import Image
 
+from gmd.schema.drawing import NEGATIVE, POSITIVE, draw_record
 from gmd.schema.metrics import METRIC_NAMES
 from gmd.schema.preview import (
     CAPTION_HEIGHT,
     GRID_GAP,
-    NEGATIVE,
     PLOT_FILES,
-    POSITIVE,
     dataset_summary,
     draw_grid,
-    draw_record,
     pick_grid_images,
     plot_dataset,
 )
@@ -165,7 +163,7 @@ def test_plots_are_written_as_pngs(small_dataset, tmp_path):
 def test_a_metric_without_values_is_skipped_and_named(small_dataset, tmp_path):
     from matplotlib.figure import Figure
 
-    from gmd.schema.preview import _plot_metrics, _summarise
+    from gmd.schema.dataset_plots import plot_metrics, summarise
 
     copy = tmp_path / "dataset"
     shutil.copytree(small_dataset, copy)
@@ -176,10 +174,10 @@ def test_a_metric_without_values_is_skipped_and_named(small_dataset, tmp_path):
             index, table.schema.field(index), pa.nulls(table.num_rows, pa.float64())
         )
         pq.write_table(table, path)
-    summary, grasps = _summarise(open_dataset(str(copy)))
+    summary, grasps = summarise(open_dataset(str(copy)))
     assert "epsilon_quality" in summary["skipped_metrics"]
     assert "epsilon_quality" not in summary["metrics"]
-    figure = _plot_metrics(Figure(), summary, grasps)
+    figure = plot_metrics(Figure(), summary, grasps)
     assert len(figure.axes) == len(summary["metrics"])
     assert any("epsilon_quality" in text.get_text() for text in figure.texts)
     titles = [ax.get_title() for ax in figure.axes]
@@ -204,7 +202,7 @@ def test_plots_name_matplotlib_when_it_is_missing(small_dataset, tmp_path, monke
 
 def test_the_schema_package_imports_without_matplotlib():
     code = (
-        "import sys, gmd.schema, gmd.schema.preview; "
+        "import sys, gmd.schema, gmd.schema.preview, gmd.schema.dataset_plots; "
         "sys.exit(any(m.split('.')[0] == 'matplotlib' for m in sys.modules))"
     )
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0

@@ -35,8 +35,8 @@ from gmd.services.bench.quality import (  # noqa: E402
 from gmd.services.cli import main  # noqa: E402
 from gmd.workers.corpus import CorpusEntry  # noqa: E402
 from gmd.workers.grasp_execution import GraspTester, InPlanePose  # noqa: E402
-from gmd.workers.judge import OUTCOMES  # noqa: E402
-from gmd.workers.metrics import MetricParams  # noqa: E402
+from gmd.workers.judge_attempts import OUTCOMES  # noqa: E402
+from gmd.workers.metric_context import MetricParams  # noqa: E402
 from gmd.workers.objects import grasps_metrics  # noqa: E402
 from gmd.workers.params import JobParams  # noqa: E402
 

@@ -34,9 +34,11 @@ def test_the_check_catches_a_leak_of_a_megabyte_per_object():
     assert report["slope_mb_per_100_objects"] > 80
 
 
-def test_rss_is_flat_over_five_hundred_objects():
-    # Forty passes over the 15 demo objects; the first hundred objects fill caches and
-    # allocator arenas, the trend is measured over the last five hundred.
-    report = _soak("--objects", "600", "--warmup", "100")
+def test_rss_is_flat_over_a_hundred_and_twenty_objects():
+    # Ten passes over the 15 demo objects; the first thirty fill caches and allocator
+    # arenas, the trend is measured over the last hundred and twenty. The long run, 600
+    # objects, is a benchmark (`gmd bench soak --objects 600`, BENCHMARKS.md): four minutes
+    # of the suite's time for the same check.
+    report = _soak("--objects", "150", "--warmup", "30")
     assert report["flat"], report
     assert report["slope_mb_per_100_objects"] < 10

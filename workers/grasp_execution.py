@@ -117,7 +117,7 @@ class GraspOutcome:
         gripper opens fully)
     top : float, metres, highest surface seen inside the predicted rectangle (0 when
         nothing was seen)
-    metrics : dict of float, the trial metrics (``gmd.workers.physics.TRIAL_METRICS``)
+    metrics : dict of float, the trial metrics (``gmd.workers.trials.TRIAL_METRICS``)
     """
 
     success: bool

@@ -4,17 +4,17 @@ Each group of the registry (``gmd.schema.metrics``) has one function here. ``Met
 runs a group only for the candidates that do not have it yet, after the groups it needs,
 and counts what it computed and how long it took. It is the evaluator's ``MetricSource``:
 ``Evaluator.decide`` asks it for groups (``group_values``) and for the fill-in
-(``complete``).
+(``complete``). What the groups know of the object, and the parameters and perturbations
+they run with, are in ``gmd.workers.metric_context``; ``python -m gmd.workers.metrics``
+writes docs/metrics.md.
 """
 
 from __future__ import annotations
 
-import hashlib
 import sys
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -29,7 +29,7 @@ from gmd.schema.metrics import (
 )
 from gmd.workers.contacts import ContactResult, compute_contacts
 from gmd.workers.gripper import GripperSpec
-from gmd.workers.physics import TrialCounts, TrialNoise, TrialParams, world_for
+from gmd.workers.metric_context import MetricParams, ObjectContext, robust_draws, trial_noises
 from gmd.workers.priori import (
     FOOTPRINT_GRID,
     PAD_GRID,
@@ -38,85 +38,12 @@ from gmd.workers.priori import (
     collision_metrics,
     footprint_minor_angle,
     mass_metrics,
-    object_radius,
     pad_metrics,
     perturbed_candidates,
-    robust_offsets,
     shape_metrics,
 )
-from gmd.workers.sampling import Candidates
-from gmd.workers.wrench import WrenchParams, wrench_metrics
-
-
-@dataclass(frozen=True)
-class MetricParams:
-    cone_edges: int = 8  # sides of each contact's friction pyramid
-    robust_samples: int = 10  # K perturbations for robust_force_closure and robust_epsilon
-    robust_trials: int = 5  # N noisy trials for robust_success_rate
-    position_sigma: float = 0.0025  # m
-    angle_sigma: float = 0.0873  # rad (5 degrees)
-    friction_range: tuple[float, float] = (0.7, 1.1)  # factor on the pads' friction
-    mass_range: tuple[float, float] = (0.8, 1.25)  # factor on the object's mass
-    com_sigma: float = 0.005  # m per axis, the centre of mass's uncertainty (robust_epsilon)
-
-    def wrench(self, gripper: GripperSpec) -> WrenchParams:
-        """The wrench space's pyramids with the gripper's soft pads."""
-        return WrenchParams(self.cone_edges, gripper.pad_radius)
-
-
-@dataclass
-class ObjectContext:
-    """What the group functions need to know about one prepared object.
-
-    Attributes
-    ----------
-    mesh : trimesh.Trimesh, world frame, on the table
-    candidates : Candidates, the object's (centred, merged) grasps
-    center_of_mass : (3,) float64, metres; mass : float, kg
-    collision_path, body_pose : the physics body (see ``PreparedObject``)
-    trials : TrialCounts, every trial run for this object so far (``run_trials``)
-    """
-
-    mesh: object
-    candidates: Candidates
-    center_of_mass: np.ndarray
-    mass: float
-    collision_path: str
-    body_pose: np.ndarray
-    gripper: GripperSpec
-    metric_params: MetricParams = field(default_factory=MetricParams)
-    trial_params: TrialParams = field(default_factory=TrialParams)
-    seed: int = 0
-    object_id: str = ""
-
-    def __post_init__(self) -> None:
-        self.radius = object_radius(self.mesh, self.center_of_mass)
-        self.trials = TrialCounts()
-
-    def rng(self, purpose: str) -> np.random.Generator:
-        """A generator fixed by the job seed, the object and the purpose, so a group's
-        random draws do not depend on which groups ran before it."""
-        digest = hashlib.sha256(f"{self.object_id}\0{purpose}".encode()).digest()
-        return np.random.default_rng([self.seed, int.from_bytes(digest[:8], "little")])
-
-    def world(self):
-        """This process's physics world with this object loaded (reloaded only when another
-        object was loaded in between)."""
-        world = world_for(self.gripper)
-        if not world.holds(self.collision_path, self.mass, self.body_pose):
-            world.load_object(self.collision_path, self.mass, self.body_pose)
-        return world
-
-    def run_trials(self, centers: np.ndarray, phis: np.ndarray, **options) -> dict[str, np.ndarray]:
-        """``PhysicsWorld.run_trials`` on this object with its trial parameters, counted
-        in ``trials``; ``options`` are its ``shake`` and ``noise``."""
-        run = self.world().run_trials(centers, phis, self.trial_params, **options)
-        self.trials.add(run)
-        return run
-
-    def subset(self, indices: np.ndarray) -> Candidates:
-        return Candidates(self.candidates.centers[indices], self.candidates.phis[indices])
-
+from gmd.workers.trials import TrialParams
+from gmd.workers.wrench import wrench_metrics
 
 GroupFunction = Callable[[ObjectContext, "MetricStore", np.ndarray], dict[str, np.ndarray]]
 
@@ -355,31 +282,6 @@ def _shape(ctx: ObjectContext, store: MetricStore, idx: np.ndarray) -> dict[str,
     return shape_metrics(ctx.subset(idx), float(store.aux["minor_angle"][0]))
 
 
-@dataclass(frozen=True)
-class RobustDraws:
-    """The K perturbations of the robust priori group, shared by an object's candidates.
-
-    Attributes
-    ----------
-    offsets : (k, 3) float64, (dx m, dy m, dphi rad) of the grasp pose
-    friction : (k,) float64, factors on the pads' friction
-    com : (k, 3) float64, metres, offsets of the centre of mass
-    """
-
-    offsets: np.ndarray
-    friction: np.ndarray
-    com: np.ndarray
-
-
-def robust_draws(ctx: ObjectContext) -> RobustDraws:
-    p = ctx.metric_params
-    rng = ctx.rng("robust_priori")
-    offsets = robust_offsets(rng, p.robust_samples, p.position_sigma, p.angle_sigma)
-    friction = rng.uniform(*p.friction_range, p.robust_samples)
-    com = rng.normal(0.0, p.com_sigma, (p.robust_samples, 3))
-    return RobustDraws(offsets, friction, com)
-
-
 def _robust_priori(
     ctx: ObjectContext, store: MetricStore, idx: np.ndarray
 ) -> dict[str, np.ndarray]:
@@ -416,19 +318,6 @@ def _trial(ctx: ObjectContext, store: MetricStore, idx: np.ndarray) -> dict[str,
 def _shake(ctx: ObjectContext, store: MetricStore, idx: np.ndarray) -> dict[str, np.ndarray]:
     grasps = ctx.subset(idx)
     return ctx.run_trials(grasps.centers, grasps.phis, shake=True)
-
-
-def trial_noises(ctx: ObjectContext) -> list[TrialNoise]:
-    """The N perturbations of the robust trials, the same for every candidate of an object."""
-    p = ctx.metric_params
-    rng = ctx.rng("robust_trials")
-    offsets = robust_offsets(rng, p.robust_trials, p.position_sigma, p.angle_sigma)
-    friction = rng.uniform(*p.friction_range, p.robust_trials)
-    mass = rng.uniform(*p.mass_range, p.robust_trials)
-    return [
-        TrialNoise(float(dx), float(dy), float(dphi), float(f), float(m))
-        for (dx, dy, dphi), f, m in zip(offsets, friction, mass, strict=True)
-    ]
 
 
 def _robust_trials(

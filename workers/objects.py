@@ -17,7 +17,8 @@ import numpy as np
 from gmd.workers.contacts import centre_on_contacts, compute_contacts
 from gmd.workers.corpus import CorpusEntry
 from gmd.workers.meshes import load_mesh
-from gmd.workers.metrics import MetricStore, ObjectContext
+from gmd.workers.metric_context import ObjectContext
+from gmd.workers.metrics import MetricStore
 from gmd.workers.params import JobParams
 from gmd.workers.preparation import PreparedObject, prepare_object
 from gmd.workers.sampling import Candidates, sample_candidates

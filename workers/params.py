@@ -18,11 +18,11 @@ from pydantic import TypeAdapter, ValidationError
 from gmd.workers.gripper import PRESETS, GripperSpec
 from gmd.workers.job import JOB_DEFAULTS, JobSpec, validation_problems
 from gmd.workers.meshes import LoadLimits
-from gmd.workers.metrics import MetricParams
-from gmd.workers.physics import TrialParams
+from gmd.workers.metric_context import MetricParams
 from gmd.workers.preparation import PrepareParams
 from gmd.workers.rendering import CameraParams
 from gmd.workers.sampling import SamplingParams
+from gmd.workers.trials import TrialParams
 
 # The stage parameter fields each of the spec's options sets: (stage, field name). The one
 # table that joins the spec to the stages, read both ways (resolving and checking).

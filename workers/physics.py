@@ -2,106 +2,27 @@
 
 One DIRECT client per process, reused for every object; between trials the saved world
 state is restored instead of reloading bodies, which keeps trials cheap and independent.
+What a trial takes and gives is in ``gmd.workers.trials``, its shake in ``gmd.workers.shake``.
 """
 
 from __future__ import annotations
 
 import os
 import tempfile
-from collections import Counter
-from dataclasses import dataclass, field
 
 import numpy as np
 
-from gmd.schema.metrics import METRIC_GROUPS
 from gmd.workers.gripper import GripperSpec, gripper_urdf
-
-TIME_STEP = 1.0 / 240.0
-
-
-@dataclass(frozen=True)
-class TrialParams:
-    # The approach: the open hand starts with its finger tips this far above the object's
-    # top and is swept straight down to the grasp pose in steps of at most approach_step;
-    # touching the object or the table on the way ends the trial (approach_collision).
-    approach_clearance: float = 0.02  # m
-    approach_step: float = 0.004  # m, below the finger thickness
-    lift_height: float = 0.10  # m
-    close_speed: float = 0.15  # m/s per finger
-    close_steps: int = 72
-    lift_steps: int = 96
-    hold_steps: int = 48
-    success_lift_fraction: float = 0.7  # the object must rise this share of the lift
-    shake_amplitudes: tuple[float, ...] = (0.01, 0.02, 0.03, 0.04)  # m, one level each
-    shake_frequency: float = 5.0  # Hz; 1 cm at 5 Hz peaks at 1 g, 4 cm at 4 g
-    twist_angle: float = 0.5236  # rad (30 degrees), one way and back
-    twist_steps: int = 24  # each way
-    held_slip: float = 0.01  # m the object may move in the hand and still count as held
-    # States no rigid grasp produces: beyond them a trial is invalid, never a success.
-    joint_tolerance: float = 0.002  # m a finger may stand beyond its joint's range
-    max_object_speed: float = 3.0  # m/s; the hand's fastest shake moves at 1.3 m/s
-    max_penetration: float = 0.005  # m of finger in the object
-    max_lift_ratio: float = 1.2  # object rise over hand rise
-
-
-@dataclass(frozen=True)
-class TrialNoise:
-    """One noisy trial's perturbation, applied to every grasp of a robust batch."""
-
-    dx: float = 0.0  # m
-    dy: float = 0.0  # m
-    dphi: float = 0.0  # rad
-    friction_factor: float = 1.0
-    mass_factor: float = 1.0
-
-
-TRIAL_METRICS = METRIC_GROUPS["trial"]
-SHAKE_METRICS = METRIC_GROUPS["shake"]
-# Why a trial was not data (``TrialInvalid.reason``), in the order the checks run.
-INVALID_REASONS = (
-    "finger beyond its joint range",
-    "object speed",
-    "finger penetration",
-    "object rose more than the hand",
+from gmd.workers.shake import rotation_angle, shake_sequence
+from gmd.workers.trials import (
+    INVALID_REASONS,
+    SHAKE_METRICS,
+    TIME_STEP,
+    TRIAL_METRICS,
+    TrialInvalid,
+    TrialNoise,
+    TrialParams,
 )
-
-
-@dataclass
-class TrialCounts:
-    """Trials run, and those that were not data by reason (``INVALID_REASONS``).
-
-    Attributes
-    ----------
-    trials : int
-    invalid : Counter reason -> trials
-    """
-
-    trials: int = 0
-    invalid: Counter[str] = field(default_factory=Counter)
-
-    def add(self, run: dict[str, np.ndarray]) -> None:
-        """Count a batch of ``PhysicsWorld.run_trials``, from its ``trial_invalid`` codes."""
-        codes = np.asarray(run["trial_invalid"], np.int64)
-        self.trials += len(codes)
-        for code in codes[codes > 0]:
-            self.invalid[INVALID_REASONS[code - 1]] += 1
-
-    @property
-    def n_invalid(self) -> int:
-        return sum(self.invalid.values())
-
-    def by_reason(self) -> dict[str, int]:
-        """Invalid trials by reason, in the order the checks run; reasons with none left out."""
-        return {reason: self.invalid[reason] for reason in INVALID_REASONS if self.invalid[reason]}
-
-
-class TrialInvalid(Exception):
-    """A trial reached a state no rigid grasp produces; ``reason`` is one of
-    ``INVALID_REASONS``."""
-
-    def __init__(self, reason: str, detail: str):
-        super().__init__(f"{reason}: {detail}")
-        self.reason = reason
 
 
 def _import_pybullet():
@@ -110,13 +31,6 @@ def _import_pybullet():
     except ImportError as error:  # pragma: no cover - pybullet is a core dependency
         raise ImportError("the physics trials need the 'pybullet' package") from error
     return pybullet
-
-
-def _rotation_angle(quat_a, quat_b, p) -> float:
-    """Angle of the rotation between two orientations, radians."""
-    diff = p.getDifferenceQuaternion(quat_a, quat_b)
-    w = min(1.0, abs(diff[3]))
-    return float(2.0 * np.arccos(w))
 
 
 class PhysicsWorld:
@@ -439,7 +353,7 @@ class PhysicsWorld:
             failed = dict.fromkeys((*TRIAL_METRICS, "center_shift_aux"), np.nan)
             failed.update(sim_success=0.0, approach_collision=1.0)
             if shake:
-                failed.update(self._shake(None, phi, params, held=False))
+                failed.update(shake_sequence(self, None, phi, params, held=False))
             return failed
 
         def move_to(z: float) -> None:
@@ -510,9 +424,9 @@ class PhysicsWorld:
             "close_displacement": float(
                 np.linalg.norm(np.subtract(object_closed[0][:2], object_start[0][:2]))
             ),
-            "close_rotation": _rotation_angle(object_start[1], object_closed[1], p),
+            "close_rotation": rotation_angle(object_start[1], object_closed[1], p),
             "lift_slip": float(np.linalg.norm(np.subtract(relative_end[0], relative_closed[0]))),
-            "lift_rotation": _rotation_angle(relative_closed[1], relative_end[1], p),
+            "lift_rotation": rotation_angle(relative_closed[1], relative_end[1], p),
             "contact_points": float(len(left) + len(right)),
             "normal_force_balance": (
                 1.0 - abs(force_left - force_right) / normal_total if normal_total > 0 else np.nan
@@ -529,77 +443,8 @@ class PhysicsWorld:
         metrics["center_shift_aux"] = float(np.linalg.norm(np.subtract(planned[0], reached[0])))
         if shake:
             top = [center[0], center[1], center[2] + params.lift_height]
-            metrics.update(self._shake(top, phi, params, held=success))
+            metrics.update(shake_sequence(self, top, phi, params, held=success))
         return metrics
-
-    def _held(self, reference, params: TrialParams) -> tuple[bool, float, float]:
-        """Whether both fingers still hold the object, and its slip (m) and rotation (rad)
-        in the hand since ``reference`` (the object's pose in the hand frame)."""
-        p, c, hand, obj = self.p, self.client, self.hand, self.object
-        relative = p.multiplyTransforms(
-            *p.invertTransform(*p.getBasePositionAndOrientation(hand, physicsClientId=c)),
-            *p.getBasePositionAndOrientation(obj, physicsClientId=c),
-        )
-        slip = float(np.linalg.norm(np.subtract(relative[0], reference[0])))
-        turn = _rotation_angle(reference[1], relative[1], p)
-        touching = all(
-            p.getContactPoints(hand, obj, finger, -1, physicsClientId=c) for finger in self.fingers
-        )
-        return bool(touching and slip < params.held_slip), slip, turn
-
-    def _shake(self, top, phi: float, params: TrialParams, held: bool) -> dict[str, float]:
-        """Translational shake of rising amplitude, then twists, from the hold pose."""
-        if not held:
-            return {
-                "shake_rotation": np.nan,
-                "shake_slip": np.nan,
-                "twist_success": 0.0,
-                "max_shake_level": 0.0,
-            }
-        p, c = self.p, self.client
-        base = p.getQuaternionFromEuler([0, 0, phi])
-        reference = p.multiplyTransforms(
-            *p.invertTransform(*p.getBasePositionAndOrientation(self.hand, physicsClientId=c)),
-            *p.getBasePositionAndOrientation(self.object, physicsClientId=c),
-        )
-
-        def pose(offset, orientation=base) -> None:
-            position = np.add(top, offset).tolist()
-            p.changeConstraint(
-                self.constraint, position, orientation, maxForce=1e4, physicsClientId=c
-            )
-            self._step(params)
-
-        period = max(2, round(1.0 / (params.shake_frequency * TIME_STEP)))
-        levels, slip, turn = 0, 0.0, 0.0
-        for amplitude in params.shake_amplitudes:
-            for axis in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)):
-                for k in range(1, period + 1):
-                    pose(np.multiply(axis, amplitude * np.sin(2 * np.pi * k / period)))
-            held, slip, turn = self._held(reference, params)
-            if not held:
-                break
-            levels += 1
-        self._check(params, "the shake")
-        shaken = levels == len(params.shake_amplitudes)
-        twisted = False
-        if shaken:
-            axis_world = (np.cos(phi), np.sin(phi), 0.0)
-            for twist_axis in ((0.0, 0.0, 1.0), axis_world):
-                for k in [*range(1, params.twist_steps + 1), *range(params.twist_steps, -1, -1)]:
-                    angle = params.twist_angle * k / params.twist_steps
-                    twist = p.getQuaternionFromAxisAngle(twist_axis, angle)
-                    pose(
-                        (0.0, 0.0, 0.0), p.multiplyTransforms([0, 0, 0], twist, [0, 0, 0], base)[1]
-                    )
-            twisted = self._held(reference, params)[0]
-            self._check(params, "the twists")
-        return {
-            "shake_rotation": turn,
-            "shake_slip": slip,
-            "twist_success": float(twisted),
-            "max_shake_level": float(levels),
-        }
 
 
 def _pose_to_pybullet(pose: np.ndarray) -> tuple[list[float], list[float]]:

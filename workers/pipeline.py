@@ -32,10 +32,11 @@ from gmd.workers.meshes import MeshRejected
 from gmd.workers.metrics import MetricStore
 from gmd.workers.objects import ObjectMetrics, object_metrics, object_rng
 from gmd.workers.params import JobParams
-from gmd.workers.physics import TrialCounts, discard_worlds
+from gmd.workers.physics import discard_worlds
 from gmd.workers.rendering import renderer_for, sample_cameras
 from gmd.workers.sampling import Candidates, diverse_subset
 from gmd.workers.time_limits import ObjectTimeout, StageTimes, time_limit
+from gmd.workers.trials import TrialCounts
 
 # The stages ``StageTimes.flat`` reports besides the metric groups (contacts, ...).
 TIMED_STAGES = ("prepare", "sample", "centre", "evaluator", "balance", "render", "project")

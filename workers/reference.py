@@ -21,7 +21,8 @@ from gmd.evaluator.expert_set import POOL_STRATA, REFERENCE_ANNOTATOR
 from gmd.schema.conventions import wrap_angle
 from gmd.schema.metrics import GROUP_SPECS, METRIC_NAMES
 from gmd.workers.corpus import CorpusEntry
-from gmd.workers.judge import JudgeObject, JudgeParams, judge_grasps, judge_labels
+from gmd.workers.judge import JudgeObject, JudgeParams
+from gmd.workers.judge_attempts import judge_grasps, judge_labels
 from gmd.workers.meshes import MeshRejected
 from gmd.workers.objects import object_metrics, object_rng
 from gmd.workers.params import JobParams

@@ -24,7 +24,8 @@ from gmd.workers.gripper import GripperSpec
 from gmd.workers.job import JobSpec
 from gmd.workers.objects import load_and_prepare
 from gmd.workers.params import JobParams
-from gmd.workers.physics import TrialParams, world_for
+from gmd.workers.physics import world_for
+from gmd.workers.trials import TrialParams
 
 
 def _entries(objects) -> dict[str, CorpusEntry]:

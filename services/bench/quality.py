@@ -64,7 +64,8 @@ from gmd.workers.corpus import (
 from gmd.workers.generated import GeneratedSpec, generated_recipes
 from gmd.workers.grasp_execution import GraspTester, GraspView, InPlanePose
 from gmd.workers.job import JOB_DEFAULTS
-from gmd.workers.judge import AttemptNoise, Judge, JudgeObject, JudgeParams
+from gmd.workers.judge import JudgeObject, JudgeParams
+from gmd.workers.judge_attempts import AttemptNoise, Judge
 from gmd.workers.objects import grasps_metrics, object_rng
 from gmd.workers.params import JobParams
 from gmd.workers.preparation import PrepareParams, default_cache_root

@@ -12,8 +12,9 @@ from gmd.workers.contacts import ray_backend
 from gmd.workers.corpus import demo_corpus
 from gmd.workers.objects import object_metrics
 from gmd.workers.params import JobParams
-from gmd.workers.physics import PhysicsWorld, TrialParams, world_for
+from gmd.workers.physics import PhysicsWorld, world_for
 from gmd.workers.time_limits import StageTimes
+from gmd.workers.trials import TrialParams
 
 RAW_STEPS = 2000
 # Simulation steps of a nominal trial that reaches the grasp pose; the approach before it is

@@ -9,7 +9,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
 
-from gmd.schema.preview import draw_record
+from gmd.schema.drawing import draw_record
 from gmd.schema.reader import Dataset, open_dataset
 from gmd.services.api.deps import require_token
 from gmd.services.api.models import Message, PreviewPublic, PreviewsPublic
