@@ -21,10 +21,11 @@ DEMO_FLAGS ?= --grid-step 0.01 --angles 10 --fill-in-budget 0
 demo: system-deps $(STAMP)
 	$(BIN)/gmd run --demo $(DEMO_FLAGS) --out $(DEMO_OUT)
 
+# Both cores (pytest-xdist); tests that share the session's small dataset run in one worker.
 test: system-deps test-system-deps lint
-	$(BIN)/pytest --durations=15
+	$(BIN)/pytest -n 2 --dist loadgroup --durations=15
 
-# Everything but the slow families (chaos, soak, browser, fuzz, bench), on both cores.
+# Everything but the slow families (the markers of pyproject.toml), on both cores.
 test-fast: system-deps lint
 	$(BIN)/pytest -m "not slow" -n 2 --dist loadgroup
 

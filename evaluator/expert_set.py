@@ -19,6 +19,7 @@ import pyarrow as pa
 import pyarrow.csv as pa_csv
 import pyarrow.parquet as pq
 
+from gmd.schema.files import staged
 from gmd.schema.metrics import METRIC_NAMES, METRIC_SPECS, in_force_closure
 
 # 1.1: labelled (when the label was given); 1.2: judge_success_rate
@@ -198,11 +199,11 @@ def expert_metrics(table: pa.Table) -> np.ndarray:
 
 
 def write_expert_set(table: pa.Table, path: str | Path) -> Path:
+    """Write an expert set to ``path``, replacing one there only once the new file is whole."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    temp = path.with_name(f".{path.name}.tmp")
-    pq.write_table(table, temp)
-    temp.replace(path)
+    with staged(path, directory=False, existing="replace") as temp:
+        pq.write_table(table, temp)
     return path
 
 

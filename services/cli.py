@@ -1,7 +1,9 @@
 """The ``gmd`` command line: run and queue jobs, serve, pull, preview, export and verify.
 
-The benchmarks (``gmd.services.bench``) and the evaluator's commands
-(``gmd.services.evaluator_cli``) register their own sub-commands; this module dispatches.
+The evaluator's commands (``gmd.services.evaluator_cli``) register their own sub-commands,
+and so do the commands of other packages through the entry point group ``gmd.commands``
+(``gmd bench``, from ``gmd.benchmarks``, which nothing of this package imports); this module
+dispatches.
 Settings (job store, data root, cache) come from ``gmd.services.settings``. Each handler
 imports the parts it runs (the pipeline alone takes seconds to import), so that ``gmd
 --help`` and the light commands start at once.
@@ -11,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib.metadata
 import json
 import os
 import signal
@@ -19,12 +22,13 @@ import sys
 from pathlib import Path
 
 from gmd.services import evaluator_cli
-from gmd.services.bench import commands as bench_commands
 from gmd.services.job_options import add_job_options, corpus_spec, spec_from_args
 from gmd.services.output import result_stream
 from gmd.services.settings import Settings, load_settings
 
 DEFAULT_OUT = "gmd-dataset"
+# Entry points whose ``register(commands)`` adds sub-commands (pyproject.toml).
+COMMAND_GROUP = "gmd.commands"
 
 
 def _run_parser(commands) -> None:
@@ -424,7 +428,10 @@ def build_parser() -> argparse.ArgumentParser:
     _export_parser(commands)
     _verify_parser(commands)
     _corpus_parser(commands)
-    bench_commands.register(commands)
+    for entry_point in sorted(
+        importlib.metadata.entry_points(group=COMMAND_GROUP), key=lambda e: e.name
+    ):
+        entry_point.load()(commands)
     _queue_parsers(commands)
     _serve_parser(commands)
     _pull_parser(commands)

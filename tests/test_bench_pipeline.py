@@ -7,8 +7,8 @@ from pathlib import Path
 import pybullet_data
 import pytest
 
+from gmd.benchmarks.pipeline import PAPER_CORPUS, bench_pipeline
 from gmd.schema.metrics import GROUP_SPECS
-from gmd.services.bench.pipeline import PAPER_CORPUS, bench_pipeline
 from gmd.services.cli import main
 from gmd.workers.corpus import discover_corpus
 from gmd.workers.pipeline import TIMED_STAGES
@@ -64,7 +64,7 @@ def test_the_full_protocol_runs_side_by_side_on_the_first_objects(report):
 
 
 def test_a_corpus_runs_as_one_job_through_a_coordinator(tmp_path):
-    from gmd.services.bench.corpus_run import bench_corpus
+    from gmd.benchmarks.corpus_run import bench_corpus
     from gmd.workers.params import JobParams
 
     params = JobParams.of(grid_step=0.03, angles=4, views=1, image_size=64)
@@ -89,7 +89,7 @@ def test_the_command_prints_and_writes_the_report(tmp_path, capsys):
 
 
 def test_the_service_benchmark_runs_both_modes_and_worker_counts_and_judges_its_goals():
-    from gmd.services.bench.service import bench_service
+    from gmd.benchmarks.service import bench_service
 
     before = set(Path(tempfile.gettempdir()).glob("gmd-bench-service-*"))
     report = bench_service(n_objects=2, grid_step=0.03, n_angles=4, seconds=1.0, ceiling_rounds=1)
@@ -134,7 +134,7 @@ def test_the_service_benchmark_runs_both_modes_and_worker_counts_and_judges_its_
 
 
 def test_the_warmed_cache_is_the_one_a_job_reads(tmp_path, monkeypatch):
-    from gmd.services.bench.service import warm_cache
+    from gmd.benchmarks.service import warm_cache
     from gmd.workers.params import JobParams
     from gmd.workers.pipeline import process_object
 
@@ -150,7 +150,7 @@ def test_the_warmed_cache_is_the_one_a_job_reads(tmp_path, monkeypatch):
 
 
 def test_a_process_of_the_machine_ceiling_that_dies_is_reported_at_once(tmp_path):
-    from gmd.services.bench.service import machine_ceiling
+    from gmd.benchmarks.service import machine_ceiling
     from gmd.workers.params import JobParams
 
     entries = discover_corpus(Path(pybullet_data.getDataPath()) / "random_urdfs")[:1]
@@ -162,7 +162,7 @@ def test_a_process_of_the_machine_ceiling_that_dies_is_reported_at_once(tmp_path
 
 
 def test_the_goal_against_the_machine_ceiling_needs_both_parts_and_enough_objects():
-    from gmd.services.bench.service import CEILING_SHARE_GOAL, judged
+    from gmd.benchmarks.service import CEILING_SHARE_GOAL, judged
 
     def met(of_ceiling, overhead, objects=60):
         throughput = {"service_next_job": {"2": {"overhead_share": overhead}}}
@@ -177,7 +177,7 @@ def test_the_goal_against_the_machine_ceiling_needs_both_parts_and_enough_object
 
 
 def test_the_machine_ceiling_pools_its_measurements_by_their_medians():
-    from gmd.services.bench.service import pooled_ceiling
+    from gmd.benchmarks.service import pooled_ceiling
 
     def runs(*seconds):
         return [{"wall_seconds": s, "cpu_seconds": s * 0.9, "failed_objects": 0} for s in seconds]
@@ -192,7 +192,7 @@ def test_the_machine_ceiling_pools_its_measurements_by_their_medians():
 
 
 def test_repeated_worker_counts_alternate_and_pool_by_worker_time():
-    from gmd.services.bench.service import pooled, worker_order
+    from gmd.benchmarks.service import pooled, worker_order
 
     assert worker_order(1) == [1, 2]
     assert worker_order(2) == [1, 2, 2, 1]  # a steady drift falls on both counts alike

@@ -276,7 +276,7 @@ def test_metrics_option_computes_only_the_groups_asked_for(ray_session, tmp_path
 
 @pytest.mark.bench
 def test_the_jobs_labelling_runs_fewer_trials_than_the_full_protocol_and_says_how_it_differs():
-    from gmd.services.bench.lazy import bench_lazy
+    from gmd.benchmarks.lazy import bench_lazy
 
     report = bench_lazy(n_objects=1, grid_step=0.02, n_angles=6, fill_in_budget=4)
     row = report["objects"][0]

@@ -14,7 +14,7 @@ from gmd.services.settings import ApiSettings, Settings
 
 ROOT = Path(__file__).resolve().parents[1]
 LINT_IMPORTS = Path(sys.executable).with_name("lint-imports")
-PACKAGES = ("services", "workers", "evaluator", "schema")
+PACKAGES = ("benchmarks", "services", "workers", "evaluator", "schema")
 
 
 def _lint_imports(cwd: Path, pythonpath: Path | None = None) -> subprocess.CompletedProcess:
@@ -42,6 +42,8 @@ def test_every_layer_imports_only_the_layers_below_it():
     [
         # upwards, across the layers
         ("schema/tables.py", "from gmd.services.settings import Settings", "gmd.services"),
+        # the service reaching for a benchmark (the CLI finds them by entry point instead)
+        ("services/cli.py", "from gmd.benchmarks import machine", "gmd.benchmarks"),
         # the judge reading the metrics, or running the PyBullet trials
         ("workers/judge.py", "from gmd.workers.metrics import MetricStore", "gmd.workers.metrics"),
         ("workers/judge.py", "import pybullet", "pybullet"),
@@ -53,7 +55,7 @@ def test_every_layer_imports_only_the_layers_below_it():
     ],
 )
 def test_a_forbidden_import_breaks_a_contract(tmp_path, module, planted, reported):
-    # A copy of the four packages as a plain `gmd` package, which PYTHONPATH puts ahead of
+    # A copy of the five packages as a plain `gmd` package, which PYTHONPATH puts ahead of
     # the editable install, with one import the design forbids.
     for name in PACKAGES:
         shutil.copytree(

@@ -10,28 +10,27 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from gmd.schema.grasps import PlanarGrasps  # noqa: E402
-from gmd.schema.loader import grasp_targets  # noqa: E402
-from gmd.services.bench.grasp_net import target_array, top_grasp, turn_and_mirror  # noqa: E402
-from gmd.services.bench.quality import (  # noqa: E402
+from gmd.benchmarks.grasp_net import target_array, top_grasp, turn_and_mirror  # noqa: E402
+from gmd.benchmarks.quality_corpora import experiment_corpus  # noqa: E402
+from gmd.benchmarks.quality_domains import (  # noqa: E402
     DOMAINS,
     FLOORS,
+    floor_grasp,
+    summarise_attempts,
+)
+from gmd.benchmarks.quality_labels import label_cells  # noqa: E402
+from gmd.benchmarks.quality_params import NetParams, QualityParams  # noqa: E402
+from gmd.benchmarks.quality_policies import (  # noqa: E402
     PAPER_POLICIES,
     POLICIES,
-    NetParams,
-    QualityParams,
-    experiment_corpus,
-    floor_grasp,
     job_positives,
-    label_cells,
     label_overlap,
     policy_labellers,
-    quality_goals,
-    sign_test,
-    stratified_share,
-    summarise_attempts,
-    wilson_interval,
 )
+from gmd.benchmarks.quality_report import quality_goals  # noqa: E402
+from gmd.benchmarks.quality_stats import sign_test, stratified_share, wilson_interval  # noqa: E402
+from gmd.schema.grasps import PlanarGrasps  # noqa: E402
+from gmd.schema.loader import grasp_targets  # noqa: E402
 from gmd.services.cli import main  # noqa: E402
 from gmd.workers.corpus import CorpusEntry  # noqa: E402
 from gmd.workers.grasp_execution import GraspTester, InPlanePose  # noqa: E402

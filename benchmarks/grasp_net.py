@@ -17,8 +17,8 @@ from scipy.ndimage import gaussian_filter
 from torch import nn
 from torch.nn import functional
 
+from gmd.benchmarks.quality_params import NetParams
 from gmd.schema.grasps import PlanarGrasps
-from gmd.services.bench.quality import NetParams
 
 MAPS = ("quality", "cos", "sin", "width")
 

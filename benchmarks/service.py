@@ -4,14 +4,12 @@ outside objects, and API latency under load."""
 
 from __future__ import annotations
 
-import asyncio
 import datetime
 import json
 import multiprocessing
 import os
 import queue
 import shutil
-import socket
 import statistics
 import subprocess
 import sys
@@ -21,14 +19,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import httpx
-import numpy as np
 import pybullet_data
 
+from gmd.benchmarks import children_cpu_seconds, machine
+from gmd.benchmarks.service_latency import api_latency, free_port
 from gmd.evaluator.registry import cached_evaluator
 from gmd.schema import open_dataset
-from gmd.services.bench import children_cpu_seconds, machine
-from gmd.services.jobs import submit_job
 from gmd.services.raytasks import LOCAL_OBJECT_STORE_BYTES
 from gmd.services.store import JobStore, sqlite_url
 from gmd.workers.corpus import CorpusEntry, discover_corpus
@@ -152,7 +148,7 @@ def bench_service(
                 )
         if ceiling_rounds:
             ceiling.append(machine_ceiling(sample, params, cache, ceiling_rounds))
-        latency = _api_latency(work, env, gmd, seconds)
+        latency = api_latency(work, env, gmd, seconds)
     finally:  # the datasets were only measured: nobody reads them afterwards
         shutil.rmtree(work, ignore_errors=True)
     throughput = {
@@ -345,7 +341,7 @@ def _timed_objects(
         {
             "wall_seconds": time.perf_counter() - wall,
             "cpu_seconds": time.process_time() + children_cpu_seconds() - cpu,
-            "failed_objects": sum(row["status"] != "ok" for row in rows),
+            "failed_objects": sum(row.status != "ok" for row in rows),
         }
     )
 
@@ -420,7 +416,7 @@ def _service_jobs(
             check=True,
         )
         job_ids.append(json.loads(done.stdout[done.stdout.index("{") :])["job_id"])
-    gcs = _free_port()
+    gcs = free_port()
     address = f"127.0.0.1:{gcs}"
     # Ray's socket paths must stay short: a folder of our own under /tmp.
     ray_temp = tempfile.mkdtemp(prefix="gmdray-", dir="/tmp")
@@ -474,74 +470,3 @@ def _wait_for_cluster(address: str, env: dict[str, str], seconds: float = 120.0)
             return
         time.sleep(1.0)
     raise RuntimeError(f"the Ray cluster at {address} did not come up in {seconds:.0f} s")
-
-
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
-def _api_latency(work: Path, env: dict[str, str], gmd: list[str], seconds: float) -> dict[str, Any]:
-    url = sqlite_url(work / "jobs.db")
-    store = JobStore(url)
-    store.migrate()
-    job_id = submit_job(store, "demo", str(work / "served"), JobParams.of(shard_size=1, limit=4))
-    port = _free_port()
-    env = {**env, "GMD_DATABASE_URL": url, "GMD_API__DEV_MODE": "1"}
-    coordinator = subprocess.Popen(
-        [*gmd, "coordinator", "--once", "--workers", "1"],
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    server = subprocess.Popen(
-        [*gmd, "serve", "--port", str(port)],
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    base = f"http://127.0.0.1:{port}"
-    try:
-        for _ in range(100):
-            try:
-                if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.2)
-        while store.job(job_id).state == "queued":
-            time.sleep(0.2)
-
-        async def load() -> list[float]:
-            latencies: list[float] = []
-            async with httpx.AsyncClient(base_url=base, timeout=5) as client:
-
-                async def one() -> None:
-                    started = time.perf_counter()
-                    response = await client.get(f"/v1/jobs/{job_id}")
-                    response.raise_for_status()
-                    latencies.append(time.perf_counter() - started)
-
-                tasks = []
-                start = time.perf_counter()
-                for i in range(int(100 * seconds)):  # open loop: one request every 10 ms
-                    await asyncio.sleep(max(0.0, start + i / 100 - time.perf_counter()))
-                    tasks.append(asyncio.create_task(one()))
-                await asyncio.gather(*tasks)
-            return latencies
-
-        latencies = np.array(asyncio.run(load())) * 1000
-        running = store.job(job_id).state == "running"
-    finally:
-        server.terminate()
-        server.wait(timeout=30)
-        coordinator.terminate()
-        coordinator.wait(timeout=60)
-    return {
-        "requests": len(latencies),
-        "rate_per_s": 100,
-        "p50_ms": float(np.percentile(latencies, 50)),
-        "p99_ms": float(np.percentile(latencies, 99)),
-        "max_ms": float(latencies.max()),
-        "job_running_throughout": running,
-    }

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import datetime
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -17,9 +18,9 @@ from typing import Any
 import psutil
 import pybullet_data
 
+from gmd.benchmarks import machine
+from gmd.benchmarks.pipeline import PAPER_CORPUS
 from gmd.schema import open_dataset
-from gmd.services.bench import machine
-from gmd.services.bench.pipeline import PAPER_CORPUS
 from gmd.services.jobs import submit_job
 from gmd.services.store import JobStore, sqlite_url
 from gmd.workers.params import JobParams
@@ -133,5 +134,5 @@ def _reason(error: str | None) -> str:
 
 
 def _median(values) -> float | None:
-    ordered = sorted(values)
-    return ordered[len(ordered) // 2] if ordered else None
+    values = list(values)
+    return statistics.median(values) if values else None

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from gmd.services.bench import machine
+from gmd.benchmarks import machine
 from gmd.workers.contacts import ray_backend
 from gmd.workers.corpus import demo_corpus
 from gmd.workers.objects import object_metrics

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import psutil
 
-from gmd.services.bench import machine
+from gmd.benchmarks import machine
 from gmd.workers.corpus import demo_corpus
 from gmd.workers.params import JobParams
 from gmd.workers.pipeline import process_object

@@ -39,7 +39,7 @@ def _trials_parser(kinds) -> None:
 
 
 def _trials(args) -> int:
-    from gmd.services.bench.trials import bench_trials
+    from gmd.benchmarks.trials import bench_trials
 
     if args.objects < 1 or args.trials < 1:
         raise ValueError("--objects and --trials must be at least 1")
@@ -59,7 +59,7 @@ def _approach_parser(kinds) -> None:
 
 
 def _approach(args) -> int:
-    from gmd.services.bench.approach import bench_approach
+    from gmd.benchmarks.approach import bench_approach
 
     report = bench_approach(args.dataset, Path(args.cache_dir) if args.cache_dir else None)
     if not args.json:
@@ -84,8 +84,8 @@ def _metrics_parser(kinds) -> None:
 
 
 def _metrics(args) -> int:
+    from gmd.benchmarks.metrics import bench_metrics
     from gmd.evaluator.costs import default_costs_path, write_group_costs
-    from gmd.services.bench.metrics import bench_metrics
 
     if args.objects < 1:
         raise ValueError("--objects must be at least 1")
@@ -123,7 +123,7 @@ def _lazy_parser(kinds) -> None:
 
 
 def _lazy(args) -> int:
-    from gmd.services.bench.lazy import bench_lazy
+    from gmd.benchmarks.lazy import bench_lazy
 
     if args.objects < 1:
         raise ValueError("--objects must be at least 1")
@@ -173,7 +173,7 @@ def _service_parser(kinds) -> None:
 
 
 def _service(args) -> int:
-    from gmd.services.bench.service import bench_service
+    from gmd.benchmarks.service import bench_service
 
     if args.objects < 2 or args.seconds <= 0 or args.rounds < 1 or args.ceiling_rounds < 0:
         raise ValueError(
@@ -213,7 +213,7 @@ def _soak_parser(kinds) -> None:
 
 
 def _soak(args) -> int:
-    from gmd.services.bench.soak import bench_soak
+    from gmd.benchmarks.soak import bench_soak
 
     report = bench_soak(args.objects, args.warmup, args.max_growth, args.leak_bytes)
     if not args.samples:
@@ -253,8 +253,8 @@ def _pipeline_parser(kinds) -> None:
 
 
 def _pipeline(args) -> int:
+    from gmd.benchmarks.pipeline import bench_pipeline
     from gmd.schema.files import atomic_write_json
-    from gmd.services.bench.pipeline import bench_pipeline
 
     try:
         cores = tuple(int(c) for c in args.cores.split(","))
@@ -294,8 +294,8 @@ def _corpus_parser(kinds) -> None:
 
 
 def _corpus(args) -> int:
+    from gmd.benchmarks.corpus_run import bench_corpus
     from gmd.schema.files import atomic_write_json
-    from gmd.services.bench.corpus_run import bench_corpus
     from gmd.workers.params import JobParams
 
     if args.count < 1 or args.workers < 1:
@@ -375,7 +375,9 @@ def _quality(args) -> int:
             "'gmd-factory[train,plots]' (CPU PyTorch: add --extra-index-url "
             "https://download.pytorch.org/whl/cpu)"
         )
-    from gmd.services.bench.quality import QualityParams, bench_quality, format_table
+    from gmd.benchmarks.quality import bench_quality
+    from gmd.benchmarks.quality_params import QualityParams
+    from gmd.benchmarks.quality_report import format_table
     from gmd.services.output import result_stream
     from gmd.services.settings import load_settings
 

@@ -9,8 +9,8 @@ from typing import Any
 
 import numpy as np
 
+from gmd.benchmarks import machine
 from gmd.schema.metrics import GROUP_SPECS, POSTERIORI_GROUPS
-from gmd.services.bench import machine
 from gmd.workers.contacts import ray_backend
 from gmd.workers.corpus import demo_corpus
 from gmd.workers.metrics import MetricStore

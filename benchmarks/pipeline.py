@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
+from gmd.benchmarks import children_cpu_seconds, machine
 from gmd.evaluator.registry import cached_evaluator
 from gmd.schema.metrics import GROUP_SPECS
-from gmd.services.bench import children_cpu_seconds, machine
 from gmd.workers.corpus import demo_corpus
 from gmd.workers.job import JOB_DEFAULTS
 from gmd.workers.params import JobParams

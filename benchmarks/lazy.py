@@ -8,9 +8,9 @@ from typing import Any
 
 import numpy as np
 
+from gmd.benchmarks import machine
 from gmd.evaluator.decision import FINE
 from gmd.evaluator.registry import cached_evaluator
-from gmd.services.bench import machine
 from gmd.workers.corpus import demo_corpus
 from gmd.workers.job import JOB_DEFAULTS
 from gmd.workers.objects import object_metrics
