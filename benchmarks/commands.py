@@ -26,6 +26,7 @@ def register(commands) -> None:
     _quality_parser(kinds)
     _approach_parser(kinds)
     _corpus_parser(kinds)
+    _fill_in_parser(kinds)
 
 
 def _trials_parser(kinds) -> None:
@@ -419,4 +420,50 @@ def _quality(args) -> int:
         f"report: {Path(args.out) / 'quality.json'}, plot: {Path(args.out) / 'quality.png'}",
         file=sys.stderr,
     )
+    return 0
+
+
+def _fill_in_parser(kinds) -> None:
+    fill_in = kinds.add_parser(
+        "fill-in",
+        help="the fill-in strategies side by side: positives kept and CPU-s per positive",
+        description="random_urdfs FIRST to FIRST+COUNT-1 (unseen by the shipped evaluator "
+        "from 100 up), each object under every strategy in the same worker, at the job's "
+        "defaults (the paper's density).",
+    )
+    fill_in.add_argument("--first", type=int, default=100, help="first random_urdfs object (100)")
+    fill_in.add_argument("--count", type=int, default=20, help="objects (20)")
+    fill_in.add_argument("--budget", type=int, default=24, help="fill-in budget (24)")
+    fill_in.add_argument(
+        "--strategies", default="even,ranked", help="comma-separated (even,ranked)"
+    )
+    fill_in.add_argument("--workers", type=int, default=2, help="processes at a time (2)")
+    fill_in.add_argument("--grid-step", type=float, default=None, help="metres (job default)")
+    fill_in.add_argument("--angles", type=int, default=None, help="angles (job default)")
+    fill_in.add_argument("--out", default=None, help="also write the JSON report here")
+    fill_in.set_defaults(handler=_fill_in)
+
+
+def _fill_in(args) -> int:
+    from gmd.benchmarks.fill_in import STRATEGIES, bench_fill_in
+    from gmd.schema.files import atomic_write_json
+
+    strategies = tuple(s for s in args.strategies.split(",") if s)
+    unknown = sorted(set(strategies) - set(STRATEGIES))
+    if unknown or not strategies:
+        raise ValueError(f"--strategies takes {', '.join(STRATEGIES)}; got {args.strategies!r}")
+    if args.count < 1 or args.workers < 1 or args.budget < 1:
+        raise ValueError("--count, --workers and --budget must be at least 1")
+    report = bench_fill_in(
+        args.first,
+        args.count,
+        args.budget,
+        strategies,
+        args.workers,
+        grid_step=args.grid_step,
+        angles=args.angles,
+    )
+    if args.out:
+        atomic_write_json(Path(args.out), report)
+    print(json.dumps(report, indent=2))
     return 0

@@ -52,6 +52,39 @@ class SettlingSource(MetricSource, Protocol):
         ...
 
 
+@runtime_checkable
+class FillIn(Protocol):
+    """Which coarse positives get every metric and the fine stage's verdict, round by round:
+    the job's budget, spent where positives are likely (``gmd.workers.fill_in``)."""
+
+    def next_round(
+        self, passed: np.ndarray, prior: np.ndarray, filled: np.ndarray, labels: np.ndarray
+    ) -> np.ndarray:
+        """The next grasps to fill in, none of them filled before; empty to stop.
+
+        Parameters
+        ----------
+        passed : (m,) int64, sorted, the candidates the coarse tree passed
+        prior : (m,) float64, the fine stage's joint score on what the coarse walk already
+            knows of each (its metrics, the rest missing), in [0, 1]; 0.5 is the fine
+            stage's threshold on full vectors
+        filled : (k,) int64, the grasps filled in so far, in order
+        labels : (k,) int8, their labels, 1 = positive
+        """
+        ...
+
+
+@dataclass(frozen=True)
+class ChosenFillIn:
+    """A fill-in decided in advance: ``chosen`` (indices among the coarse positives), in
+    one round."""
+
+    chosen: np.ndarray
+
+    def next_round(self, passed, prior, filled, labels) -> np.ndarray:
+        return np.asarray(self.chosen, np.int64) if len(filled) == 0 else np.zeros(0, np.int64)
+
+
 class MatrixSource:
     """A metric source over known vectors: ``X`` (n, 36) float64, NaN where unknown."""
 

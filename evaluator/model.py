@@ -23,7 +23,6 @@ import hashlib
 import json
 import zipfile
 from collections import Counter
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +35,7 @@ from gmd.evaluator.decision import (
     FINE,
     UNLABELLED,
     Decision,
+    FillIn,
     MetricSource,
     SettlingSource,
     as_source,
@@ -252,7 +252,7 @@ class Evaluator(ClassifierMixin, BaseEstimator):
     def decide(
         self,
         metrics: MetricSource | np.ndarray,
-        fill_in: Callable[[np.ndarray], np.ndarray] | None = None,
+        fill_in: FillIn | None = None,
         sequential: bool = True,
     ) -> Decision:
         """Both stages over a metric source, or over known metric vectors (n, 36).
@@ -260,27 +260,46 @@ class Evaluator(ClassifierMixin, BaseEstimator):
         The candidates walk the coarse tree level by level and a metric group is asked for
         only where a node needs it. The candidates the tree passes get every metric (the
         supplementary fill-in) and are judged by the fine model: all of them, or those
-        ``fill_in`` (passed indices -> the ones to fill in, a subset) picks, the others
-        left ``UNLABELLED``. With ``sequential``, a source that can run its noisy trials one
-        draw at a time (``SettlingSource``, the worker's store) stops them for a grasp once
-        its verdict is settled.
+        ``fill_in`` picks round by round (given the fine stage's score on what the walk
+        already knows of each, and the labels of the rounds before), the others left
+        ``UNLABELLED``. With ``sequential``, a source that can run its noisy trials one draw
+        at a time (``SettlingSource``, the worker's store) stops them for a grasp once its
+        verdict is settled.
         """
         check_is_fitted(self, "tree_")
         source = as_source(metrics)
         n = len(source)
         walked = walk(self.tree_, list(METRIC_NAMES), FEATURE_GROUPS, n, source.group_values)
         coarse_positive = np.flatnonzero(walked.label == 1)
-        passed = coarse_positive if fill_in is None else np.sort(fill_in(coarse_positive))
-        if not np.isin(passed, coarse_positive).all():
-            raise ValueError("fill_in may choose only among the grasps the coarse tree passed")
         p_xgb, p_svm = np.full(n, np.nan), np.full(n, np.nan)
-        if sequential and isinstance(source, SettlingSource):
-            vectors = source.complete_until_settled(passed, self.fine_.accept_vectors)
-        else:
-            vectors = source.complete(passed)
-        p_xgb[passed], p_svm[passed] = self.fine_.model_probabilities(vectors)
         label = np.zeros(n, np.int8)
-        label[passed] = self.fine_.accept(p_xgb[passed], p_svm[passed])
+        filled = np.zeros(0, np.int64)
+        if fill_in is None:
+            prior, batch = None, coarse_positive
+        else:
+            prior = self.prior(source, walked.asked, coarse_positive)
+            batch = np.asarray(fill_in.next_round(coarse_positive, prior, filled, label[filled]))
+        while len(batch):
+            batch = batch.astype(np.int64)
+            if (
+                not np.isin(batch, coarse_positive).all()
+                or np.isin(batch, filled).any()
+                or len(np.unique(batch)) < len(batch)
+            ):
+                raise ValueError(
+                    "fill_in may choose only among the grasps the coarse tree passed, each once"
+                )
+            if sequential and isinstance(source, SettlingSource):
+                vectors = source.complete_until_settled(batch, self.fine_.accept_vectors)
+            else:
+                vectors = source.complete(batch)
+            p_xgb[batch], p_svm[batch] = self.fine_.model_probabilities(vectors)
+            label[batch] = self.fine_.accept(p_xgb[batch], p_svm[batch])
+            filled = np.concatenate([filled, batch])
+            if fill_in is None:
+                break
+            batch = np.asarray(fill_in.next_round(coarse_positive, prior, filled, label[filled]))
+        passed = np.sort(filled)
         stage = np.full(n, COARSE, object)
         stage[coarse_positive] = UNLABELLED
         stage[passed] = FINE
@@ -292,6 +311,25 @@ class Evaluator(ClassifierMixin, BaseEstimator):
                 requested[group] = int(asked.sum())
         rejected_by = np.where((label == 1) | (stage == UNLABELLED), "", stage).astype(object)
         return Decision(label, stage, rejected_by, p_xgb, p_svm, requested)
+
+    def prior(
+        self, source: MetricSource, asked: dict[str, np.ndarray], indices: np.ndarray
+    ) -> np.ndarray:
+        """(len(indices),) the fine stage's joint score (``FineModel.predict_proba``) on what
+        the coarse walk knows of ``indices``: the groups it ``asked`` for each, every other
+        metric missing (XGBoost routes a missing value by its learnt default, the SVM's
+        imputer fills it). No metric is computed: the source already holds those values."""
+        partial = np.full((len(indices), len(METRIC_NAMES)), np.nan)
+        column = {name: i for i, name in enumerate(METRIC_NAMES)}
+        for group, seen in asked.items():
+            rows = np.flatnonzero(seen[indices])
+            if len(rows) == 0:
+                continue
+            for name, values in source.group_values(group, indices[rows]).items():
+                partial[rows, column[name]] = values
+        if len(indices) == 0:
+            return np.zeros(0)
+        return self.fine_.predict_proba(partial)[:, 1]
 
     def predict(self, X) -> np.ndarray:
         """(n,) 0/1 labels of full metric vectors (n, 36)."""

@@ -9,11 +9,18 @@ failed trial: "fine"), so balancing can draw half of each.
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Callable
 
 import numpy as np
 
-from gmd.evaluator.decision import COARSE, FINE, PROVISIONAL, Decision, MetricSource, as_source
+from gmd.evaluator.decision import (
+    COARSE,
+    FINE,
+    PROVISIONAL,
+    Decision,
+    FillIn,
+    MetricSource,
+    as_source,
+)
 from gmd.schema.metrics import in_force_closure
 
 
@@ -61,7 +68,7 @@ class ProvisionalRule:
     def decide(
         self,
         metrics: MetricSource | np.ndarray,
-        fill_in: Callable[[np.ndarray], np.ndarray] | None = None,
+        fill_in: FillIn | None = None,
         sequential: bool = True,
     ) -> Decision:
         """Label every candidate of ``metrics``, asking for the trial only where a grasp is

@@ -10,14 +10,13 @@ name resolves to decides with the same ``decide``, so no caller asks which it ha
 from __future__ import annotations
 
 import re
-from collections.abc import Callable
 from functools import cache
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from gmd.evaluator.decision import DEFAULT_EVALUATOR, PROVISIONAL, Decision, MetricSource
+from gmd.evaluator.decision import DEFAULT_EVALUATOR, PROVISIONAL, Decision, FillIn, MetricSource
 from gmd.evaluator.model import Evaluator, EvaluatorError, default_evaluator_path
 from gmd.evaluator.provisional import ProvisionalRule
 
@@ -36,7 +35,7 @@ class Decider(Protocol):
     def decide(
         self,
         metrics: MetricSource | np.ndarray,
-        fill_in: Callable[[np.ndarray], np.ndarray] | None = None,
+        fill_in: FillIn | None = None,
         sequential: bool = True,
     ) -> Decision: ...
 

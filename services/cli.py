@@ -374,6 +374,37 @@ def _cmd_verify(args) -> int:
     return 1 if damaged else 0
 
 
+def _stats_parser(commands) -> None:
+    stats = commands.add_parser(
+        "stats",
+        help="how dense a dataset is: positives per object and image, coverage",
+        description="Positives per object (distinct grasps) and per image, the share of images "
+        "with at least 1 and 5 positives, each image's coverage (its positives' rectangles over "
+        "the object's pixels) and the quality histogram, as JSON on stdout.",
+    )
+    stats.add_argument("dataset", help="dataset directory or fsspec URL")
+    stats.add_argument("--plot", metavar="PNG", help="also draw positives per object and shares")
+    stats.set_defaults(handler=_cmd_stats)
+
+
+def _cmd_stats(args) -> int:
+    from gmd.schema.reader import open_dataset
+    from gmd.schema.stats import dataset_stats, plot_stats
+
+    stats = dataset_stats(open_dataset(args.dataset))
+    if args.plot:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        figure = Figure(figsize=(10, 4))
+        FigureCanvasAgg(figure)
+        plot_stats(stats, figure)
+        figure.savefig(args.plot, dpi=100)
+        stats["plot"] = str(Path(args.plot).resolve())
+    print(json.dumps(stats, indent=2))
+    return 0
+
+
 def _corpus_parser(commands) -> None:
     corpus = commands.add_parser("corpus", help="generated corpora")
     kinds = corpus.add_subparsers(dest="corpus_command", required=True)
@@ -427,6 +458,7 @@ def build_parser() -> argparse.ArgumentParser:
     _preview_parser(commands)
     _export_parser(commands)
     _verify_parser(commands)
+    _stats_parser(commands)
     _corpus_parser(commands)
     for entry_point in sorted(
         importlib.metadata.entry_points(group=COMMAND_GROUP), key=lambda e: e.name

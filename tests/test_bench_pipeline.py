@@ -220,3 +220,17 @@ def test_repeated_worker_counts_alternate_and_pool_by_worker_time():
     assert both["outside_objects"]["shard_writing"] == pytest.approx((0.02 + 3 * 0.06) / 4)
     assert sum(both["outside_objects"].values()) == pytest.approx(both["overhead_share"])
     assert both["runs"] == [short, long] and both["job_seconds"] == 100
+
+
+def test_the_fill_in_benchmark_runs_both_strategies_on_the_same_objects():
+    from gmd.benchmarks.fill_in import bench_fill_in
+
+    report = bench_fill_in(first=100, count=2, budget=8, workers=1, grid_step=0.02, angles=6)
+    assert report["objects"] == ["random_urdfs/100/100.urdf", "random_urdfs/101/101.urdf"]
+    for name in ("even", "ranked"):
+        measured = report["strategies"][name]
+        assert measured["objects_ok"] == 2 and measured["failed"] == []
+        # Each strategy spends at most the budget, and counts what it kept per object.
+        assert 0 < measured["filled_in_per_object_mean"] <= 8
+        assert sum(measured["per_object"].values()) == measured["positives_per_object"]["total"]
+    assert "positives_ranked_over_even" in report

@@ -13,6 +13,7 @@ from gmd.schema import open_dataset
 from gmd.schema.metrics import METRIC_GROUPS, METRIC_NAMES, in_force_closure
 from gmd.services.cli import main
 from gmd.services.coordinator import SHARD_PLAN
+from gmd.workers.job import JobSpec
 
 from .helpers import box_on_table
 
@@ -70,11 +71,13 @@ def test_demo_run_gives_positives_negatives_images_and_a_preview(ray_session, tm
     grasps = ds.grasps()
     labels = grasps.column("label").to_numpy()
     assert labels.sum() == summary["positives"]
-    # Balanced per object: as many negatives as positives wherever there are enough.
+    # Balanced per object: as many negatives as positives, and at least the floor of 16
+    # (each object has hundreds of negatives to draw from).
     objects = ds.objects()
-    assert (
-        objects.column("n_positive").to_numpy() >= objects.column("n_negative").to_numpy()
-    ).all()
+    n_positive = objects.column("n_positive").to_numpy()
+    floor = JobSpec().negatives_floor
+    assert floor > 0
+    assert (objects.column("n_negative").to_numpy() == np.maximum(n_positive, floor)).all()
     assert objects.column("n_unlabelled").to_pylist() == [0, 0, 0]
     filled = objects.column("n_filled_in").to_numpy()
     assert (filled >= objects.column("n_positive").to_numpy()).all() and filled.min() > 0

@@ -10,7 +10,7 @@ from sklearn.base import clone
 from sklearn.utils.estimator_checks import parametrize_with_checks
 
 from gmd.evaluator.costs import load_group_costs
-from gmd.evaluator.decision import MatrixSource
+from gmd.evaluator.decision import ChosenFillIn, MatrixSource
 from gmd.evaluator.expert_set import (
     ExpertSetError,
     expert_metrics,
@@ -119,7 +119,7 @@ def test_a_fill_in_budget_labels_only_the_chosen_coarse_positives_and_keeps_no_o
     passed = np.flatnonzero(full.stage == "fine")
     chosen = passed[::3]
     source = CountingSource(X)
-    budgeted = evaluator.decide(source, fill_in=lambda coarse_positive: coarse_positive[::3])
+    budgeted = evaluator.decide(source, fill_in=ChosenFillIn(chosen))
     assert np.array_equal(np.flatnonzero(budgeted.stage == "fine"), chosen)
     left_out = np.setdiff1d(passed, chosen)
     assert set(budgeted.stage[left_out]) == {"unlabelled"}
@@ -131,7 +131,7 @@ def test_a_fill_in_budget_labels_only_the_chosen_coarse_positives_and_keeps_no_o
     keep = balance(budgeted.label, budgeted.rejected_by, np.random.default_rng(0))
     assert not np.isin(left_out, keep).any() and budgeted.label.sum() > 0
     with pytest.raises(ValueError, match="coarse tree passed"):
-        evaluator.decide(X, fill_in=lambda coarse_positive: np.arange(len(X)))
+        evaluator.decide(X, fill_in=ChosenFillIn(np.arange(len(X))))
 
 
 def test_the_evaluator_and_the_fine_model_follow_scikit_learn(trained):

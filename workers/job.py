@@ -19,6 +19,7 @@ from gmd.schema.metrics import resolve_groups
 from gmd.workers.gripper import PRESETS
 
 GripperName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
+FillInName = Literal["ranked", "even"]
 
 
 def _no_nul(value: str) -> str:
@@ -80,8 +81,27 @@ class JobSpec(BaseModel):
         default=24,
         ge=0,
         le=100_000,
-        description="coarse positives per object labelled fully, spread over position and "
-        "angle; the others are not kept; 0 for all",
+        description="coarse positives per object labelled fully, chosen by --fill-in; the "
+        "others are not kept; 0 for all",
+    )
+    fill_in: FillInName = Field(
+        default="ranked",
+        description="where the budget goes: 'ranked' (the likeliest coarse positives, then "
+        "the neighbours of confirmed ones) or 'even' (spread over position and angle)",
+    )
+    fill_in_target: int = Field(
+        default=0,
+        ge=0,
+        le=100_000,
+        description="stop an object's ranked fill-in at this many positives; 0 spends the "
+        "whole budget",
+    )
+    negatives_floor: int = Field(
+        default=16,
+        ge=0,
+        le=100_000,
+        description="negatives kept per object at least, where it has fewer positives (fine "
+        "rejections first), so that an image without a positive still teaches",
     )
     exhaustive: bool = Field(
         default=False,

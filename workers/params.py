@@ -33,6 +33,9 @@ SET_BY_SPEC: dict[str, tuple[tuple[str, str], ...]] = {
     "image_size": (("camera", "width"), ("camera", "height")),
     "target_size": (("prepare", "target_size"),),
 }
+# Options added since jobs were first stored, at the value that gives the behaviour before
+# them (issue 31: the even fill-in, no floor of negatives).
+BEFORE_OPTION: dict[str, Any] = {"fill_in": "even", "negatives_floor": 0}
 _STAGE_TYPES = {"sampling": SamplingParams, "camera": CameraParams, "prepare": PrepareParams}
 
 
@@ -103,6 +106,10 @@ class JobParams:
         """
         if "spec" not in values:
             values = _with_spec(values)
+        if isinstance(values.get("spec"), dict):
+            # A job stored before an option existed keeps the behaviour it was queued with,
+            # so that resuming it labels and keeps the same grasps.
+            values = {**values, "spec": {**BEFORE_OPTION, **values["spec"]}}
         try:
             return _JOB_PARAMS.validate_python(values)
         except ValidationError as error:

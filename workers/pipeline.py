@@ -28,13 +28,14 @@ from gmd.schema.shards import ShardBuilder, ShardSummary
 from gmd.schema.tables import ObjectRecord
 from gmd.workers.balance import balance
 from gmd.workers.corpus import CorpusEntry
+from gmd.workers.fill_in import EvenFillIn, RankedFillIn
 from gmd.workers.meshes import MeshRejected
 from gmd.workers.metrics import MetricStore
 from gmd.workers.objects import ObjectMetrics, object_metrics, object_rng
 from gmd.workers.params import JobParams
 from gmd.workers.physics import discard_worlds
 from gmd.workers.rendering import renderer_for, sample_cameras
-from gmd.workers.sampling import Candidates, diverse_subset
+from gmd.workers.sampling import Candidates
 from gmd.workers.time_limits import ObjectTimeout, StageTimes, time_limit
 from gmd.workers.trials import TrialCounts
 
@@ -131,8 +132,8 @@ def label_grasps(store: MetricStore, params: JobParams, decider: Decider) -> Dec
     candidate first; the decider's lazy walk and fill-in then compute only what is still
     missing, so the labels are the ones a plain job gives. The fill-in covers at most
     ``params.spec.fill_in_budget`` coarse positives (analysis runs: all), chosen by
-    ``fill_in_choice`` with a generator of the object's own (so the choice does not depend
-    on sharding or on other draws).
+    ``fill_in_for`` with a generator of the object's own (so the choice does not depend on
+    sharding or on other draws).
     """
     spec = params.spec
     if spec.groups:
@@ -140,26 +141,25 @@ def label_grasps(store: MetricStore, params: JobParams, decider: Decider) -> Dec
     fill_in = None
     if spec.fill_in_budget and not spec.groups:
         rng = object_rng(spec.seed, f"{store.context.object_id}\0fill-in")
-        fill_in = fill_in_choice(store.context.candidates, params, rng)
+        fill_in = fill_in_for(store.context.candidates, params, rng)
     return decider.decide(store, fill_in=fill_in, sequential=params.sequential_trials)
 
 
-def fill_in_choice(candidates: Candidates, params: JobParams, rng: np.random.Generator):
-    """The fill-in's choice among an object's coarse positives: ``fill_in_budget`` of
-    them, spread evenly over position and angle (``diverse_subset``, with the half
-    opening as the angle's lever: the distance a finger tip moves)."""
-
-    def choose(passed: np.ndarray) -> np.ndarray:
-        chosen = diverse_subset(
-            candidates.centers[passed],
-            candidates.phis[passed],
-            params.spec.fill_in_budget,
-            params.gripper.max_opening / 2,
-            rng,
-        )
-        return passed[chosen]
-
-    return choose
+def fill_in_for(
+    candidates: Candidates, params: JobParams, rng: np.random.Generator
+) -> RankedFillIn | EvenFillIn:
+    """The job's fill-in (``spec.fill_in``) over an object's candidates."""
+    spec = params.spec
+    if spec.fill_in == "even":
+        return EvenFillIn(candidates, spec.fill_in_budget, params.gripper.max_opening / 2, rng)
+    return RankedFillIn.for_job(
+        candidates,
+        spec.fill_in_budget,
+        spec.fill_in_target,
+        params.sampling.grid_step,
+        params.sampling.n_angles,
+        rng,
+    )
 
 
 def _annotate(
@@ -176,7 +176,7 @@ def _annotate(
         if params.spec.groups:
             keep = np.arange(len(found.candidates))
         else:
-            keep = balance(decided.label, decided.rejected_by, rng)
+            keep = balance(decided.label, decided.rejected_by, rng, params.spec.negatives_floor)
     with times.stage("render"):
         images = render_object(found, params, rng)
     with times.stage("project"):
