@@ -440,6 +440,9 @@ def _fill_in_parser(kinds) -> None:
     fill_in.add_argument("--workers", type=int, default=2, help="processes at a time (2)")
     fill_in.add_argument("--grid-step", type=float, default=None, help="metres (job default)")
     fill_in.add_argument("--angles", type=int, default=None, help="angles (job default)")
+    fill_in.add_argument(
+        "--operating-point", default="votes", help="votes, precision or training (votes)"
+    )
     fill_in.add_argument("--out", default=None, help="also write the JSON report here")
     fill_in.set_defaults(handler=_fill_in)
 
@@ -462,6 +465,7 @@ def _fill_in(args) -> int:
         args.workers,
         grid_step=args.grid_step,
         angles=args.angles,
+        operating_point=args.operating_point,
     )
     if args.out:
         atomic_write_json(Path(args.out), report)

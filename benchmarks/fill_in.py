@@ -65,10 +65,17 @@ def bench_fill_in(
     seed: int = 0,
     grid_step: float | None = None,
     angles: int | None = None,
+    operating_point: str = "votes",
 ) -> dict[str, Any]:
     """random_urdfs ``first`` to ``first + count - 1`` under each fill-in strategy, at the
-    job's defaults (the paper's density) unless ``grid_step`` / ``angles`` say otherwise."""
-    options = {"fill_in_budget": budget, "seed": seed, "shard_size": 1}
+    job's defaults (the paper's density) unless ``grid_step`` / ``angles`` say otherwise,
+    labelled at ``operating_point``."""
+    options = {
+        "fill_in_budget": budget,
+        "seed": seed,
+        "shard_size": 1,
+        "operating_point": operating_point,
+    }
     if grid_step:
         options["grid_step"] = grid_step
     if angles:

@@ -126,6 +126,8 @@ class Decision:
         positives and unlabelled grasps
     p_xgb, p_svm : (n,) float64, the fine models' probabilities, NaN where not asked
     requested : Counter group -> distinct candidates the decision asked that group for
+    quality : (n,) float64, the calibrated success probability of each grasp the fine
+        stage judged, NaN elsewhere (and for evaluators without a calibration)
     """
 
     label: np.ndarray
@@ -134,6 +136,11 @@ class Decision:
     p_xgb: np.ndarray
     p_svm: np.ndarray
     requested: Counter[str] = field(default_factory=Counter)
+    quality: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.quality is None:
+            object.__setattr__(self, "quality", np.full(len(self.label), np.nan))
 
     def __len__(self) -> int:
         return len(self.label)

@@ -5,19 +5,34 @@ highest recall at which that model alone reaches the target precision (0.95 by d
 Each vote is conservative by itself, and the fine stage, which needs both, more so; the
 thresholds and how often each model's vote rejects what the other accepts (``votes_``,
 out of fold) are stored with the evaluator.
+
+The two probabilities also combine into one graded score, ``quality``: their mean mapped by
+an isotonic regression onto the expert labels' success rate, fitted on out-of-fold
+probabilities (whole objects held out when the objects are known), so a quality of 0.7 means
+that about 70 % of such grasps succeed in the judge's hands. Its reliability table and
+calibration error are measured out of fold as well (the isotonic map itself fitted on the
+other folds), and its operating points (``OPERATING_POINTS``) are thresholds on it.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from sklearn.base import BaseEstimator, ClassifierMixin
-from sklearn.model_selection import StratifiedKFold, cross_val_predict
+from sklearn.isotonic import IsotonicRegression
+from sklearn.model_selection import GroupKFold, StratifiedKFold, cross_val_predict
 from sklearn.utils.multiclass import check_classification_targets, type_of_target
 from sklearn.utils.validation import check_is_fitted, validate_data
 
 # Out-of-fold thresholds need folds whose training part still holds three grasps of each
 # label, as the SVM's own three-fold calibration does.
 MIN_PER_LABEL = 4
+# How a grasp's fine verdict is reached: "votes", both models at their own precision
+# thresholds (the rule before issue 31); "precision", the calibrated quality at the lowest
+# threshold whose out-of-fold precision reaches the target; "training", the quality
+# threshold at which the share accepted out of fold equals the expert set's positive rate
+# (as many positives as the judge finds, for detector training).
+OPERATING_POINTS = ("votes", "precision", "training")
+RELIABILITY_BINS = 10
 
 
 def _xgb(seed: int):
@@ -94,6 +109,41 @@ def vote_counts(
     }
 
 
+def reliability_table(y: np.ndarray, quality: np.ndarray, bins: int = RELIABILITY_BINS) -> dict:
+    """Equal-width bins of ``quality`` over [0, 1]: per bin the grasps, their mean quality and
+    their labels' success rate; and the expected calibration error (the grasp-weighted mean
+    gap between the two)."""
+    y, quality = np.asarray(y, np.float64), np.asarray(quality, np.float64)
+    index = np.minimum((quality * bins).astype(np.int64), bins - 1)
+    rows, gap = [], 0.0
+    for b in range(bins):
+        inside = index == b
+        n = int(inside.sum())
+        mean_quality = float(quality[inside].mean()) if n else None
+        success = float(y[inside].mean()) if n else None
+        if n:
+            gap += n * abs(mean_quality - success)
+        rows.append(
+            {
+                "low": b / bins,
+                "high": (b + 1) / bins,
+                "grasps": n,
+                "quality": mean_quality,
+                "success": success,
+            }
+        )
+    return {"bins": rows, "calibration_error": gap / max(len(y), 1)}
+
+
+def _accepted_scores(y: np.ndarray, accepted: np.ndarray) -> dict:
+    hits = int(np.sum(accepted & (np.asarray(y) == 1)))
+    return {
+        "accepted": int(accepted.sum()),
+        "precision": hits / max(int(accepted.sum()), 1),
+        "recall": hits / max(int(np.sum(np.asarray(y) == 1)), 1),
+    }
+
+
 def _towards_half(p: np.ndarray, threshold: float) -> np.ndarray:
     """``p`` mapped monotonically onto [0, 1] with ``threshold`` at 0.5."""
     low = p / (2 * threshold) if threshold > 0 else np.ones_like(p)
@@ -116,6 +166,11 @@ class FineModel(ClassifierMixin, BaseEstimator):
     xgb_threshold_, svm_threshold_ : float, acceptance thresholds on their probabilities
     votes_ : dict, out-of-fold counts of grasps each model accepts, both accept, and one
         accepts while the other rejects, with precision and recall of each vote and of both
+    calibration_ : (xs, ys) float64 arrays, the isotonic map from the models' mean
+        probability to the quality (linear between its points, clipped at the ends)
+    operating_points_ : dict point -> quality threshold ("precision", "training")
+    operating_points_report_ : dict point -> out-of-fold accepted, precision, recall
+    reliability_ : dict, the out-of-fold reliability table and calibration error
     classes_ : (2,) the labels, 0 and 1
     """
 
@@ -129,7 +184,7 @@ class FineModel(ClassifierMixin, BaseEstimator):
         tags.classifier_tags.multi_class = False
         return tags
 
-    def fit(self, X, y):
+    def fit(self, X, y, groups=None):
         X, y = validate_data(self, X, y, ensure_all_finite="allow-nan", dtype=np.float64)
         check_classification_targets(y)
         kind = type_of_target(y, input_name="y", raise_unknown=True)
@@ -158,9 +213,67 @@ class FineModel(ClassifierMixin, BaseEstimator):
             out_of_fold.append(oof[:, 1])
         self.xgb_threshold_, self.svm_threshold_ = thresholds
         self.votes_ = vote_counts(encoded, *out_of_fold, *thresholds)
+        self._calibrate(X, encoded, groups, folds, out_of_fold)
         self.xgb_ = _xgb(self.seed).fit(X, encoded)
         self.svm_ = _svm(self.seed).fit(X, encoded)
         return self
+
+    def _calibrate(self, X, y, groups, folds, out_of_fold) -> None:
+        """``calibration_``, ``operating_points_`` and ``reliability_`` (class docstring)."""
+        if groups is not None and len(np.unique(groups)) >= 2:
+            # Held-out objects: the calibration a new object's grasps get.
+            by_object = list(GroupKFold(min(5, len(np.unique(groups)))).split(X, y, groups))
+            out_of_fold = [
+                cross_val_predict(make(self.seed), X, y, cv=by_object, method="predict_proba")[:, 1]
+                for make in (_xgb, _svm)
+            ]
+            splits = by_object
+        else:
+            splits = list(folds.split(X, y))
+        joint = (out_of_fold[0] + out_of_fold[1]) / 2
+        isotonic = IsotonicRegression(y_min=0.0, y_max=1.0, out_of_bounds="clip").fit(joint, y)
+        self.calibration_ = (
+            np.asarray(isotonic.X_thresholds_, np.float64),
+            np.asarray(isotonic.y_thresholds_, np.float64),
+        )
+        held_out = np.zeros(len(y))
+        for train, test in splits:
+            fold = IsotonicRegression(y_min=0.0, y_max=1.0, out_of_bounds="clip")
+            held_out[test] = fold.fit(joint[train], y[train]).predict(joint[test])
+        self.reliability_ = reliability_table(y, held_out)
+        accepted = int(round(y.mean() * len(y)))
+        training = float(np.sort(held_out)[::-1][max(accepted, 1) - 1])
+        # Where the target precision is out of reach out of fold, precision_threshold falls
+        # back to the point of best precision, which can lie below the training point; a
+        # precision point never accepts more than the training point.
+        precision = max(precision_threshold(y, held_out, self.target_precision), training)
+        self.operating_points_ = {"precision": precision, "training": training}
+        self.operating_points_report_ = {
+            name: _accepted_scores(y, held_out >= threshold)
+            for name, threshold in self.operating_points_.items()
+        }
+
+    def quality(self, p_xgb: np.ndarray, p_svm: np.ndarray) -> np.ndarray:
+        """(n,) the calibrated success probability of grasps with these model probabilities;
+        NaN for an evaluator saved without a calibration."""
+        calibration = getattr(self, "calibration_", None)
+        if calibration is None:
+            return np.full(len(p_xgb), np.nan)
+        return np.interp((np.asarray(p_xgb) + np.asarray(p_svm)) / 2, *calibration)
+
+    def accept_at(self, p_xgb: np.ndarray, p_svm: np.ndarray, point: str) -> np.ndarray:
+        """(n,) bool, the verdict at the operating point ``point`` (``OPERATING_POINTS``)."""
+        if point == "votes":
+            return self.accept(p_xgb, p_svm)
+        points = getattr(self, "operating_points_", None)
+        if point not in OPERATING_POINTS:
+            raise ValueError(f"operating point {point!r}: choose one of {OPERATING_POINTS}")
+        if points is None:
+            raise ValueError(
+                f"this evaluator has no calibrated quality, so no {point!r} operating point: "
+                "train it again (gmd train-evaluator) or use the 'votes' point"
+            )
+        return self.quality(p_xgb, p_svm) >= points[point]
 
     def model_probabilities(self, X) -> tuple[np.ndarray, np.ndarray]:
         """Each model's probability of the positive class: ``(p_xgb, p_svm)``, (n,) each."""

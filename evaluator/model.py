@@ -40,7 +40,7 @@ from gmd.evaluator.decision import (
     SettlingSource,
     as_source,
 )
-from gmd.evaluator.fine import FineModel
+from gmd.evaluator.fine import OPERATING_POINTS, FineModel
 from gmd.evaluator.lazy import walk
 from gmd.evaluator.tree import LEAF, CostSensitiveTreeClassifier
 from gmd.schema.files import sha256_file, staged
@@ -208,7 +208,7 @@ class Evaluator(ClassifierMixin, BaseEstimator):
         # The fine model learns from every expert grasp, not only those the coarse stage
         # passes: exhaustive runs and `gmd bench lazy` judge it on every candidate, and a
         # model that never saw the easy negatives accepts some of them.
-        fine = FineModel(self.target_precision, self.seed).fit(X, y)
+        fine = FineModel(self.target_precision, self.seed).fit(X, y, groups=objects)
         self.tree_, self.fine_, self.classes_ = tree, fine, np.array([0, 1])
         self.n_features_in_ = X.shape[1]
         self.evaluator_id_, self.content_hash_ = "unsaved", ""
@@ -234,6 +234,11 @@ class Evaluator(ClassifierMixin, BaseEstimator):
             "fine_thresholds": {"xgb": fine.xgb_threshold_, "svm": fine.svm_threshold_},
             # Out of fold: how often each model's vote overrules the other's acceptance.
             "fine_votes": fine.votes_,
+            # The graded quality: its out-of-fold reliability (whole objects held out) and
+            # what each operating point accepts there.
+            "quality_reliability": fine.reliability_,
+            "operating_points": fine.operating_points_,
+            "operating_points_out_of_fold": fine.operating_points_report_,
             "fine_training_rows": int(len(y)),
             "training_scores": {
                 "coarse": classification_scores(y, passed),
@@ -254,6 +259,7 @@ class Evaluator(ClassifierMixin, BaseEstimator):
         metrics: MetricSource | np.ndarray,
         fill_in: FillIn | None = None,
         sequential: bool = True,
+        operating_point: str = "votes",
     ) -> Decision:
         """Both stages over a metric source, or over known metric vectors (n, 36).
 
@@ -264,9 +270,19 @@ class Evaluator(ClassifierMixin, BaseEstimator):
         already knows of each, and the labels of the rounds before), the others left
         ``UNLABELLED``. With ``sequential``, a source that can run its noisy trials one draw
         at a time (``SettlingSource``, the worker's store) stops them for a grasp once its
-        verdict is settled.
+        verdict is settled. ``operating_point`` (``OPERATING_POINTS``) is the fine verdict's
+        rule: the two votes, or a threshold on the calibrated quality.
         """
         check_is_fitted(self, "tree_")
+        if operating_point not in OPERATING_POINTS:
+            raise ValueError(
+                f"operating point {operating_point!r}: choose one of {OPERATING_POINTS}"
+            )
+        fine = self.fine_
+
+        def accept_vectors(vectors: np.ndarray) -> np.ndarray:
+            return fine.accept_at(*fine.model_probabilities(vectors), operating_point)
+
         source = as_source(metrics)
         n = len(source)
         walked = walk(self.tree_, list(METRIC_NAMES), FEATURE_GROUPS, n, source.group_values)
@@ -290,11 +306,11 @@ class Evaluator(ClassifierMixin, BaseEstimator):
                     "fill_in may choose only among the grasps the coarse tree passed, each once"
                 )
             if sequential and isinstance(source, SettlingSource):
-                vectors = source.complete_until_settled(batch, self.fine_.accept_vectors)
+                vectors = source.complete_until_settled(batch, accept_vectors)
             else:
                 vectors = source.complete(batch)
             p_xgb[batch], p_svm[batch] = self.fine_.model_probabilities(vectors)
-            label[batch] = self.fine_.accept(p_xgb[batch], p_svm[batch])
+            label[batch] = fine.accept_at(p_xgb[batch], p_svm[batch], operating_point)
             filled = np.concatenate([filled, batch])
             if fill_in is None:
                 break
@@ -310,7 +326,9 @@ class Evaluator(ClassifierMixin, BaseEstimator):
             if asked.any():
                 requested[group] = int(asked.sum())
         rejected_by = np.where((label == 1) | (stage == UNLABELLED), "", stage).astype(object)
-        return Decision(label, stage, rejected_by, p_xgb, p_svm, requested)
+        quality = np.full(n, np.nan)
+        quality[passed] = fine.quality(p_xgb[passed], p_svm[passed])
+        return Decision(label, stage, rejected_by, p_xgb, p_svm, requested, quality)
 
     def prior(
         self, source: MetricSource, asked: dict[str, np.ndarray], indices: np.ndarray
@@ -395,6 +413,7 @@ class Evaluator(ClassifierMixin, BaseEstimator):
                     "min_samples_leaf": tree.min_samples_leaf,
                 },
                 "thresholds": self.thresholds,
+                **_calibration_entry(self.fine_),
                 "report": self.report_,
                 "files": files,
                 "svm_types": sorted(svm_types),
@@ -438,6 +457,11 @@ class Evaluator(ClassifierMixin, BaseEstimator):
         fine.svm_ = _load_svm(directory / SVM_FILE, manifest.get("svm_types", []))
         fine.xgb_threshold_ = float(manifest["thresholds"]["xgb"])
         fine.svm_threshold_ = float(manifest["thresholds"]["svm"])
+        if "calibration" in manifest:  # evaluators saved before issue 31 have none
+            fine.calibration_ = tuple(
+                np.asarray(manifest["calibration"][k], np.float64) for k in ("scores", "quality")
+            )
+            fine.operating_points_ = {k: float(v) for k, v in manifest["operating_points"].items()}
         fine.classes_ = np.array([0, 1])
         fine.n_features_in_ = len(METRIC_NAMES)
         evaluator.tree_, evaluator.fine_, evaluator.report_ = tree, fine, report
@@ -446,6 +470,18 @@ class Evaluator(ClassifierMixin, BaseEstimator):
         evaluator.evaluator_id_ = manifest["evaluator_id"]
         evaluator.content_hash_ = manifest["content_hash"]
         return evaluator
+
+
+def _calibration_entry(fine: FineModel) -> dict[str, Any]:
+    """The manifest's ``calibration`` (the isotonic map's points) and ``operating_points``,
+    where the fine model has them."""
+    if getattr(fine, "calibration_", None) is None:
+        return {}
+    scores, quality = fine.calibration_
+    return {
+        "calibration": {"scores": scores.tolist(), "quality": quality.tolist()},
+        "operating_points": dict(fine.operating_points_),
+    }
 
 
 def _verified_manifest(directory: Path) -> dict[str, Any]:

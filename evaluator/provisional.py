@@ -70,11 +70,13 @@ class ProvisionalRule:
         metrics: MetricSource | np.ndarray,
         fill_in: FillIn | None = None,
         sequential: bool = True,
+        operating_point: str = "votes",
     ) -> Decision:
         """Label every candidate of ``metrics``, asking for the trial only where a grasp is
-        in force closure. ``fill_in`` and ``sequential`` are the evaluator's: the rule has
-        no coarse stage whose positives a budget could pick among and no noisy trials, so
-        it labels every grasp and ignores them."""
+        in force closure. ``fill_in``, ``sequential`` and ``operating_point`` are the
+        evaluator's: the rule has no coarse stage whose positives a budget could pick among,
+        no noisy trials and no graded score, so it labels every grasp and ignores them (its
+        grasps' quality is NaN)."""
         source = as_source(metrics)
         n = len(source)
         everyone = np.arange(n)

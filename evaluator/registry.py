@@ -37,6 +37,7 @@ class Decider(Protocol):
         metrics: MetricSource | np.ndarray,
         fill_in: FillIn | None = None,
         sequential: bool = True,
+        operating_point: str = "votes",
     ) -> Decision: ...
 
 

@@ -60,7 +60,9 @@ def grasp_targets(
 
     Each positive grasp paints its rectangle, shortened along the opening to ``shrink`` of
     its width as GG-CNN does (the centre of a grasp is where it is good), with its quality,
-    angle and width. Where rectangles overlap the higher quality wins.
+    angle and width. Where rectangles overlap the higher quality wins. With
+    ``quality_column="quality"`` (``GraspImageDataset``) the paint is the calibrated quality
+    instead of 1, a graded target.
 
     Parameters
     ----------
@@ -73,19 +75,43 @@ def grasp_targets(
     -------
     maps : dict of (h, w) float32: ``quality`` in [0, 1]; ``cos`` and ``sin`` of twice the
         image angle (radians from +u towards +v; twice, so the two directions of an axis
-        agree); ``width``, the opening in pixels (0 where no grasp painted)
+        agree); ``width``, the opening in pixels (0 where no grasp painted); ``negative``, 1
+        where a negative's rectangle lies and no positive's: the pixels an explicit negative
+        vouches for, as a loss mask or weight (a map of positives alone, learnt with an
+        unmasked loss, cannot tell "known bad" from "never labelled")
     """
-    h, w = shape
     quality_map = np.zeros(shape, np.float32)
     angle_map = np.zeros(shape, np.float32)
     width_map = np.zeros(shape, np.float32)
+    negative_map = np.zeros(shape, np.float32)
     if grasps.labels is not None:
+        for inside in _rectangles(grasps[grasps.labels == 0], shape, shrink):
+            negative_map[inside] = 1.0
         grasps = grasps.positives
     quality = np.ones(len(grasps)) if grasps.quality is None else grasps.quality
-    rows, cols = np.mgrid[0:h, 0:w]
-    # One painted rectangle per positive: a few hundred per image, each touching a small
-    # box of pixels, so a loop over grasps with vectorised pixels is the cheap way round.
-    for i in np.argsort(quality, kind="stable"):
+    order = np.argsort(quality, kind="stable")
+    for i, inside in zip(order, _rectangles(grasps[order], shape, shrink), strict=True):
+        quality_map[inside] = quality[i]
+        angle_map[inside] = grasps.angle[i]
+        width_map[inside] = grasps.width[i]
+    painted = quality_map > 0
+    negative_map[painted] = 0.0
+    return {
+        "quality": quality_map,
+        "cos": np.where(painted, np.cos(2 * angle_map), 0).astype(np.float32),
+        "sin": np.where(painted, np.sin(2 * angle_map), 0).astype(np.float32),
+        "width": width_map,
+        "negative": negative_map,
+    }
+
+
+def _rectangles(grasps: PlanarGrasps, shape: tuple[int, int], shrink: float):
+    """Per grasp, the (rows, cols) boolean mask of its painted rectangle, as index arrays:
+    shortened along the opening to ``shrink`` of its width, its jaw size across."""
+    h, w = shape
+    # One rectangle per grasp: a few hundred per image, each touching a small box of
+    # pixels, so a loop over grasps with vectorised pixels is the cheap way round.
+    for i in range(len(grasps)):
         (u, v), angle, width, jaw = (
             grasps.center[i],
             grasps.angle[i],
@@ -97,21 +123,14 @@ def grasp_targets(
         r0, r1 = max(int(v - reach), 0), min(int(v + reach) + 2, h)
         c0, c1 = max(int(u - reach), 0), min(int(u + reach) + 2, w)
         if r0 >= r1 or c0 >= c1:
+            yield (np.zeros(0, np.int64), np.zeros(0, np.int64))
             continue
-        du, dv = cols[r0:r1, c0:c1] - u, rows[r0:r1, c0:c1] - v
+        rows, cols = np.mgrid[r0:r1, c0:c1]
+        du, dv = cols - u, rows - v
         along = du * math.cos(angle) + dv * math.sin(angle)
         across = -du * math.sin(angle) + dv * math.cos(angle)
         inside = (np.abs(along) <= half_along) & (np.abs(across) <= half_across)
-        quality_map[r0:r1, c0:c1][inside] = quality[i]
-        angle_map[r0:r1, c0:c1][inside] = angle
-        width_map[r0:r1, c0:c1][inside] = width
-    painted = quality_map > 0
-    return {
-        "quality": quality_map,
-        "cos": np.where(painted, np.cos(2 * angle_map), 0).astype(np.float32),
-        "sin": np.where(painted, np.sin(2 * angle_map), 0).astype(np.float32),
-        "width": width_map,
-    }
+        yield rows[inside], cols[inside]
 
 
 class GraspImageDataset:

@@ -22,7 +22,8 @@ from gmd.schema.metrics import METRIC_NAMES, METRIC_SPECS
 # 1.1: objects.cpu_seconds. 2.0: six metrics replaced (docs/metrics.md), width is the held
 # opening, objects count invalid trials and corrected widths. 2.1: grasps.noisy_trials,
 # objects.n_filled_in and n_unlabelled (the fill-in budget, sequential noisy trials).
-SCHEMA_VERSION = "2.1"
+# 2.2: grasps.quality (the calibrated success probability; null in datasets before it).
+SCHEMA_VERSION = "2.2"
 
 # Stages that decide a label. ``provisional`` is the force-closure-and-sim-success rule
 # used until a trained evaluator labels; ``coarse`` and ``fine`` are the evaluator's stages.
@@ -63,6 +64,14 @@ _GRASP_FIELDS = [
     ),
     _field("p_xgb", pa.float32(), "", "fine model XGBoost probability", nullable=True),
     _field("p_svm", pa.float32(), "", "fine model SVM probability", nullable=True),
+    _field(
+        "quality",
+        pa.float32(),
+        "",
+        "calibrated success probability (the evaluator's isotonic map of the fine models' "
+        "mean probability); null where the fine stage did not judge the grasp",
+        nullable=True,
+    ),
     _field(
         "noisy_trials",
         pa.int8(),
@@ -124,7 +133,7 @@ OBJECTS_SCHEMA = pa.schema(
 )
 
 # Columns stored with nulls where the in-memory value is NaN ("not computed").
-_NULLABLE_FLOATS = frozenset((*METRIC_NAMES, "p_xgb", "p_svm"))
+_NULLABLE_FLOATS = frozenset((*METRIC_NAMES, "p_xgb", "p_svm", "quality"))
 # Counts held as floats in memory, NaN where there is none: a null integer on disk.
 _NULLABLE_COUNTS = frozenset(("noisy_trials",))
 

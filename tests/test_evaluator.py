@@ -398,3 +398,77 @@ def test_labelled_grasps_take_precedence_over_the_reference_and_keep_its_judge_r
     assert summary["relabelled"] == 1 and summary["rows"] == 4
     assert summary["rows_by_origin"] == {"import": 2, "reference-auto": 2}
     assert read_expert_set(out).column("label").to_pylist() == merged.column("label").to_pylist()
+
+
+def test_the_quality_is_calibrated_out_of_fold_and_its_operating_points_nest(trained):
+    table, evaluator = trained
+    fine, report = evaluator.fine_, evaluator.report_
+    reliability = report["quality_reliability"]
+    # Out of fold, whole objects held out: the quality says how often such grasps succeed.
+    assert reliability["calibration_error"] <= 0.1
+    assert sum(b["grasps"] for b in reliability["bins"]) == len(table)
+    points = report["operating_points"]
+    assert 0 < points["training"] <= points["precision"] <= 1
+    held_out = report["operating_points_out_of_fold"]
+    positives = int(table.column("label").to_numpy().sum())
+    # The training point accepts about as many as there are positives; the precision point
+    # fewer, and more precisely.
+    assert 0.7 * positives <= held_out["training"]["accepted"] <= 1.3 * positives
+    assert held_out["precision"]["precision"] >= held_out["training"]["precision"]
+    # The quality rises with the models' mean probability, within [0, 1].
+    probabilities = np.linspace(0, 1, 21)
+    quality = fine.quality(probabilities, probabilities)
+    assert (np.diff(quality) >= 0).all() and quality.min() >= 0 and quality.max() <= 1
+
+
+def test_each_operating_point_labels_by_the_quality_and_survives_a_save(trained, tmp_path):
+    table, evaluator = trained
+    X = expert_metrics(table)
+    decided = {p: evaluator.decide(X, operating_point=p) for p in ("precision", "training")}
+    fine = decided["precision"].stage == "fine"
+    assert np.isnan(decided["precision"].quality[~fine]).all()
+    assert np.isfinite(decided["precision"].quality[fine]).all()
+    threshold = evaluator.report_["operating_points"]
+    for point, decision in decided.items():
+        assert np.array_equal(decision.label[fine] == 1, decision.quality[fine] >= threshold[point])
+    # A lower threshold on the same score: every precision positive is a training positive.
+    assert (decided["training"].label >= decided["precision"].label).all()
+    loaded = Evaluator.load(evaluator.save(tmp_path / "calibrated"))
+    again = loaded.decide(X, operating_point="training")
+    assert np.array_equal(again.label, decided["training"].label)
+    assert np.allclose(again.quality, decided["training"].quality, equal_nan=True)
+    with pytest.raises(ValueError, match="operating point"):
+        evaluator.decide(X, operating_point="recall")
+
+
+def test_an_evaluator_without_a_calibration_keeps_its_votes_and_says_so(trained, tmp_path):
+    table, evaluator = trained
+    X = expert_metrics(table)
+    old = clone(evaluator).fit(X, table.column("label").to_numpy())
+    del old.fine_.calibration_, old.fine_.operating_points_
+    loaded = Evaluator.load(old.save(tmp_path / "before-issue-31"))
+    votes = loaded.decide(X)
+    assert np.isnan(votes.quality).all() and votes.label.sum() > 0
+    with pytest.raises(ValueError, match="no calibrated quality"):
+        loaded.decide(X, operating_point="training")
+
+
+def test_the_shipped_evaluators_training_point_finds_the_judges_share_of_positives():
+    from gmd.evaluator.expert_set import read_expert_set
+    from gmd.evaluator.model import default_evaluator_path
+    from gmd.evaluator.registry import load_evaluator
+
+    shipped = load_evaluator("default")
+    reference = read_expert_set(
+        default_evaluator_path().parent / "reference" / "reference-demo.parquet"
+    )
+    X, y = expert_metrics(reference), reference.column("label").to_numpy()
+    labels = {
+        p: shipped.decide(X, operating_point=p).label for p in ("votes", "precision", "training")
+    }
+    # In sample (these are its training rows), so only the sizes are asserted: the training
+    # point labels about as many positives as the judge found, several times the others.
+    assert 0.7 * y.sum() <= labels["training"].sum() <= 1.3 * y.sum()
+    assert labels["training"].sum() > 2 * max(labels["votes"].sum(), labels["precision"].sum())
+    report = shipped.report_
+    assert report["quality_reliability"]["calibration_error"] <= 0.05

@@ -137,3 +137,33 @@ def test_a_job_stored_before_the_options_keeps_its_behaviour():
     legacy = JobParams.from_dict(stored)
     assert legacy.spec.fill_in == "even" and legacy.spec.negatives_floor == 0
     assert JobParams.from_dict(JobParams.of().to_dict()).spec.fill_in == "ranked"
+
+
+def test_the_training_point_keeps_every_votes_positive_and_more(private_cache):
+    from gmd.evaluator.registry import cached_evaluator
+    from gmd.workers.corpus import demo_corpus
+    from gmd.workers.params import JobParams
+    from gmd.workers.pipeline import process_object
+
+    entry = demo_corpus()[9]  # random_urdfs 009: positives on a coarse grid
+    kept = {}
+    for point in ("votes", "training"):
+        params = JobParams.of(
+            grid_step=0.02,
+            angles=6,
+            views=1,
+            image_size=64,
+            fill_in_budget=0,
+            operating_point=point,
+        )
+        decider = cached_evaluator("default", None, params.gripper.friction)
+        grasps = process_object(entry, params, private_cache, decider).grasps
+        positive = grasps["label"] == 1
+        kept[point] = set(grasps["candidate_id"][positive].tolist())
+        # Every fully labelled grasp has its quality; the label follows the point.
+        fine = grasps["stage"] == "fine"
+        assert np.isfinite(grasps["quality"][fine]).all()
+        assert np.isnan(grasps["quality"][~fine]).all()
+    # The shipped evaluator's votes need a mean probability of at least 0.82, whose quality
+    # is above the training point's threshold: the training point keeps a superset.
+    assert kept["votes"] <= kept["training"] and len(kept["training"]) > len(kept["votes"])

@@ -227,3 +227,15 @@ def test_a_labeller_relabels_every_image_from_its_own_rows(small_dataset):
     for part in relabelled.split({"a": 0.5, "b": 0.5}).values():
         item = part[0]
         np.testing.assert_array_equal(item["grasps"].labels, force_closure(rows_of(item)))
+
+
+def test_explicit_negatives_give_a_mask_where_no_positive_paints():
+    positive = _grasp(20, 20, 0, 12, 6)
+    negative = _grasp(24, 20, 0, 12, 6, label=0)
+    far = _grasp(5, 35, 0, 6, 4, label=0)
+    maps = grasp_targets(PlanarGrasps.concatenate([positive, negative, far]), (40, 40))
+    mask, painted = maps["negative"], maps["quality"] > 0
+    # Negative pixels exist, and none where a positive paints (the positive wins).
+    assert mask.sum() > 0 and not (mask.astype(bool) & painted).any()
+    assert mask[35, 5] == 1 and mask[20, 20] == 0
+    assert grasp_targets(positive, (40, 40))["negative"].sum() == 0

@@ -62,7 +62,10 @@ def test_the_stats_agree_with_the_datasets_own_rows(small_dataset):
     assert stats["per_object"] == {o: int(positives.get(o, 0)) for o in stats["per_object"]}
     assert stats["positives"] == positives.sum() > 0
     assert 0 < stats["coverage"]["max"] <= 1
-    assert stats["quality_histogram"] is None  # the dataset has no quality column
+    # The calibrated quality: on every grasp the fine stage judged, and on no other.
+    judged = grasps.stage == "fine"
+    assert grasps.quality[judged].notna().all() and grasps.quality[~judged].isna().all()
+    assert sum(stats["quality_histogram"]["counts"]) == judged.sum() > 0
 
 
 def test_gmd_stats_prints_json_and_draws(small_dataset, tmp_path):

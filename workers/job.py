@@ -20,6 +20,8 @@ from gmd.workers.gripper import PRESETS
 
 GripperName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
 FillInName = Literal["ranked", "even"]
+# gmd.evaluator.fine.OPERATING_POINTS, written here so that the spec imports no model.
+OperatingPoint = Literal["votes", "precision", "training"]
 
 
 def _no_nul(value: str) -> str:
@@ -95,6 +97,12 @@ class JobSpec(BaseModel):
         le=100_000,
         description="stop an object's ranked fill-in at this many positives; 0 spends the "
         "whole budget",
+    )
+    operating_point: OperatingPoint = Field(
+        default="votes",
+        description="the fine verdict: 'votes' (both models at their own precision "
+        "thresholds), or a threshold on the calibrated quality: 'precision' (the target "
+        "precision out of fold) or 'training' (as many positives as the judge finds)",
     )
     negatives_floor: int = Field(
         default=16,

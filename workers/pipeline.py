@@ -142,7 +142,12 @@ def label_grasps(store: MetricStore, params: JobParams, decider: Decider) -> Dec
     if spec.fill_in_budget and not spec.groups:
         rng = object_rng(spec.seed, f"{store.context.object_id}\0fill-in")
         fill_in = fill_in_for(store.context.candidates, params, rng)
-    return decider.decide(store, fill_in=fill_in, sequential=params.sequential_trials)
+    return decider.decide(
+        store,
+        fill_in=fill_in,
+        sequential=params.sequential_trials,
+        operating_point=spec.operating_point,
+    )
 
 
 def fill_in_for(
@@ -267,6 +272,7 @@ def project_kept(
         "stage": decided.stage[keep],
         "p_xgb": decided.p_xgb[keep],
         "p_svm": decided.p_svm[keep],
+        "quality": decided.quality[keep],
         **{name: metrics[name][keep] for name in METRIC_NAMES},
         "noisy_trials": noisy_trials[keep],
     }
