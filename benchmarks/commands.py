@@ -426,37 +426,48 @@ def _quality(args) -> int:
 def _fill_in_parser(kinds) -> None:
     fill_in = kinds.add_parser(
         "fill-in",
-        help="the fill-in strategies side by side: positives kept and CPU-s per positive",
+        help="fill-in strategies and operating points side by side: positives kept, CPU-s "
+        "per positive, the judge's confirmations",
         description="random_urdfs FIRST to FIRST+COUNT-1 (unseen by the shipped evaluator "
-        "from 100 up), each object under every strategy in the same worker, at the job's "
+        "from 100 up), each object under every configuration in the same worker, at the job's "
         "defaults (the paper's density).",
     )
     fill_in.add_argument("--first", type=int, default=100, help="first random_urdfs object (100)")
     fill_in.add_argument("--count", type=int, default=20, help="objects (20)")
     fill_in.add_argument("--budget", type=int, default=24, help="fill-in budget (24)")
     fill_in.add_argument(
-        "--strategies", default="even,ranked", help="comma-separated (even,ranked)"
+        "--strategies",
+        default="even,ranked",
+        help="comma-separated FILL_IN[:POINT[:BUDGET]], e.g. even:votes:24,ranked:training:96 "
+        "(even,ranked)",
+    )
+    fill_in.add_argument(
+        "--operating-point", default="votes", help="votes, precision or training (votes)"
+    )
+    fill_in.add_argument(
+        "--judge",
+        type=int,
+        default=0,
+        metavar="N",
+        help="the judge attempts up to N kept positives and N negatives per object and "
+        "configuration (0: none)",
     )
     fill_in.add_argument("--workers", type=int, default=2, help="processes at a time (2)")
     fill_in.add_argument("--grid-step", type=float, default=None, help="metres (job default)")
     fill_in.add_argument("--angles", type=int, default=None, help="angles (job default)")
-    fill_in.add_argument(
-        "--operating-point", default="votes", help="votes, precision or training (votes)"
-    )
     fill_in.add_argument("--out", default=None, help="also write the JSON report here")
     fill_in.set_defaults(handler=_fill_in)
 
 
 def _fill_in(args) -> int:
-    from gmd.benchmarks.fill_in import STRATEGIES, bench_fill_in
+    from gmd.benchmarks.fill_in import bench_fill_in
     from gmd.schema.files import atomic_write_json
 
     strategies = tuple(s for s in args.strategies.split(",") if s)
-    unknown = sorted(set(strategies) - set(STRATEGIES))
-    if unknown or not strategies:
-        raise ValueError(f"--strategies takes {', '.join(STRATEGIES)}; got {args.strategies!r}")
-    if args.count < 1 or args.workers < 1 or args.budget < 1:
-        raise ValueError("--count, --workers and --budget must be at least 1")
+    if not strategies:
+        raise ValueError("--strategies names at least one configuration")
+    if args.count < 1 or args.workers < 1 or args.budget < 1 or args.judge < 0:
+        raise ValueError("--count, --workers and --budget must be at least 1, --judge at least 0")
     report = bench_fill_in(
         args.first,
         args.count,
@@ -466,6 +477,7 @@ def _fill_in(args) -> int:
         grid_step=args.grid_step,
         angles=args.angles,
         operating_point=args.operating_point,
+        judge_sample=args.judge,
     )
     if args.out:
         atomic_write_json(Path(args.out), report)

@@ -222,15 +222,37 @@ def test_repeated_worker_counts_alternate_and_pool_by_worker_time():
     assert both["runs"] == [short, long] and both["job_seconds"] == 100
 
 
-def test_the_fill_in_benchmark_runs_both_strategies_on_the_same_objects():
-    from gmd.benchmarks.fill_in import bench_fill_in
+def test_the_fill_in_benchmark_runs_its_configurations_on_the_same_objects_and_judges():
+    from gmd.benchmarks.fill_in import bench_fill_in, parse_config
 
-    report = bench_fill_in(first=100, count=2, budget=8, workers=1, grid_step=0.02, angles=6)
+    report = bench_fill_in(
+        first=100,
+        count=2,
+        budget=8,
+        strategies=("even:votes", "ranked:training:6"),
+        workers=1,
+        grid_step=0.02,
+        angles=6,
+        judge_sample=2,
+    )
     assert report["objects"] == ["random_urdfs/100/100.urdf", "random_urdfs/101/101.urdf"]
-    for name in ("even", "ranked"):
+    for name, budget in (("even:votes", 8), ("ranked:training:6", 6)):
         measured = report["strategies"][name]
         assert measured["objects_ok"] == 2 and measured["failed"] == []
-        # Each strategy spends at most the budget, and counts what it kept per object.
-        assert 0 < measured["filled_in_per_object_mean"] <= 8
+        # Each configuration spends at most its budget, and counts what it kept per object.
+        assert 0 < measured["filled_in_per_object_mean"] <= budget
         assert sum(measured["per_object"].values()) == measured["positives_per_object"]["total"]
-    assert "positives_ranked_over_even" in report
+        judge = measured["judge"]
+        # Up to two of each kind judged per object; every kept object has 16 negatives.
+        assert judge["judged_negatives"] == 4
+        assert judge["judged_positives"] == sum(min(2, n) for n in measured["per_object"].values())
+        assert judge["confirmed_positives_estimate"] <= measured["positives_per_object"]["total"]
+    assert "positives_ranked:training:6_over_even:votes" in report
+    assert parse_config("ranked", "precision", 30) == {
+        "fill_in": "ranked",
+        "operating_point": "precision",
+        "fill_in_budget": 30,
+    }
+    for wrong in ("spread", "ranked:recall", "ranked:votes:many", "ranked:votes:0"):
+        with pytest.raises(ValueError, match="configuration"):
+            parse_config(wrong, "votes", 24)
