@@ -17,7 +17,8 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from gmd.evaluator.decision import DEFAULT_EVALUATOR, PROVISIONAL, Decision, FillIn, MetricSource
-from gmd.evaluator.model import Evaluator, EvaluatorError, default_evaluator_path
+from gmd.evaluator.directory import EvaluatorError, default_evaluator_path
+from gmd.evaluator.model import Evaluator
 from gmd.evaluator.provisional import ProvisionalRule
 
 # What an installed evaluator may be called: a name, never a path.

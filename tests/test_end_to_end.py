@@ -8,7 +8,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from gmd.evaluator.model import default_evaluator_path
+from gmd.evaluator.directory import default_evaluator_path
 from gmd.schema import open_dataset
 from gmd.schema.metrics import METRIC_GROUPS, METRIC_NAMES, in_force_closure
 from gmd.services.cli import main

@@ -454,8 +454,8 @@ def test_an_evaluator_without_a_calibration_keeps_its_votes_and_says_so(trained,
 
 
 def test_the_shipped_evaluators_training_point_finds_the_judges_share_of_positives():
+    from gmd.evaluator.directory import default_evaluator_path
     from gmd.evaluator.expert_set import read_expert_set
-    from gmd.evaluator.model import default_evaluator_path
     from gmd.evaluator.registry import load_evaluator
 
     shipped = load_evaluator("default")

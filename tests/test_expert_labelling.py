@@ -11,8 +11,9 @@ import pytest
 from fastapi.testclient import TestClient
 from PIL import Image
 
+from gmd.evaluator.directory import default_evaluator_path
 from gmd.evaluator.expert_set import expert_metrics, read_expert_set
-from gmd.evaluator.model import Evaluator, default_evaluator_path
+from gmd.evaluator.model import Evaluator
 from gmd.services.api.main import create_app
 from gmd.services.cli import main
 from gmd.services.pools import (

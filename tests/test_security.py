@@ -20,14 +20,14 @@ from fastapi.testclient import TestClient
 from sklearn.pipeline import Pipeline
 from sklearn.preprocessing import FunctionTransformer
 
-from gmd.evaluator.model import (
+from gmd.evaluator.directory import (
     SVM_TYPES,
-    Evaluator,
     EvaluatorError,
-    _content_hash,
+    content_hash,
     default_evaluator_path,
     skops_types,
 )
+from gmd.evaluator.model import Evaluator
 from gmd.schema.files import sha256_file
 from gmd.services.api.main import create_app
 from gmd.services.coordinator import serve_jobs
@@ -79,7 +79,7 @@ def _hand_made_evaluator(directory: Path, marker: Path, record_types: bool) -> P
     manifest["files"]["fine_svm.skops"] = sha256_file(svm)
     if record_types:  # the attacker also writes what the manifest says the file holds
         manifest["svm_types"] = sorted(skops_types(svm))
-    manifest["content_hash"] = _content_hash(manifest)
+    manifest["content_hash"] = content_hash(manifest)
     (directory / "manifest.json").write_text(json.dumps(manifest))
     return directory
 

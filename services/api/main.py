@@ -17,7 +17,8 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from prometheus_client import CollectorRegistry, Gauge, generate_latest
 
-from gmd.evaluator.model import Evaluator, default_evaluator_path
+from gmd.evaluator.directory import default_evaluator_path
+from gmd.evaluator.model import Evaluator
 from gmd.services.api.deps import reject_nul
 from gmd.services.api.guards import RequestGuard
 from gmd.services.api.ratelimit import RateLimitMiddleware
