@@ -73,8 +73,17 @@ def _configs_task(
 ) -> dict[str, dict]:
     """One object under each configuration's job, in this process: kept positives, CPU-s,
     and the judge's verdicts on a sample of them. The object is prepared first, untimed, so
-    that no configuration pays for the cache."""
-    prepare_entry(entry, JobParams.from_dict(next(iter(jobs.values()))), Path(cache_dir))
+    that no configuration pays for the cache; an object that cannot be prepared (a broken
+    mesh) fails alone, with its reason, as a job's object does."""
+    try:
+        prepare_entry(entry, JobParams.from_dict(next(iter(jobs.values()))), Path(cache_dir))
+    except Exception as error:  # the object's own failure, reported with the others
+        failed = {
+            "object_id": entry.object_id,
+            "status": "failed",
+            "error": f"{type(error).__name__}: {error}",
+        }
+        return {name: dict(failed) for name in jobs}
     out = {}
     for name, params_dict in jobs.items():
         params = JobParams.from_dict(params_dict)
@@ -84,6 +93,7 @@ def _configs_task(
         cpu = time.process_time() - cpu_before + children_cpu_seconds() - children_before
         record = result.record
         out[name] = {
+            "object_id": entry.object_id,
             "status": record.status,
             "error": record.error,
             "cpu_seconds": cpu,
@@ -93,7 +103,11 @@ def _configs_task(
             "unlabelled": record.n_unlabelled,
         }
         if judge_sample and record.status == "ok":
-            out[name].update(_judged(entry, params, result.grasps, cache_dir, judge_sample, seed))
+            try:
+                judged = _judged(entry, params, result.grasps, cache_dir, judge_sample, seed)
+            except Exception as error:  # the judge cannot build this object: none judged
+                judged = {"judge_error": f"{type(error).__name__}: {error}"}
+            out[name].update(judged)
     return out
 
 
@@ -193,17 +207,18 @@ def _summary(config, entries, measured, judge_sample) -> dict[str, Any]:
         "cpu_seconds_per_object_median": statistics.median(cpu) if len(ok) else None,
         "cpu_seconds_per_positive": float(cpu.sum() / positives.sum()) if positives.sum() else None,
         "filled_in_per_object_mean": float(np.mean([m["filled_in"] for m in ok])) if ok else None,
-        "per_object": {e.object_id: m["positives"] for e, m in zip(entries, measured, strict=True)},
+        "per_object": {m["object_id"]: m["positives"] for m in ok},
     }
     if judge_sample:
         summary["judge"] = _judge_summary(ok, cpu)
     return summary
 
 
-def _judge_summary(ok: list[dict], cpu: np.ndarray) -> dict[str, Any]:
+def _judge_summary(measured: list[dict], cpu: np.ndarray) -> dict[str, Any]:
     """The judge's precision on the kept positives (pooled over the judged ones, with its
     95 % Wilson interval), its rejection of kept negatives, and the confirmed positives
-    estimated object by object."""
+    estimated object by object (an object the judge could not build counts none)."""
+    ok = [m for m in measured if "judge_error" not in m]
     judged = sum(m["judged_positives"] for m in ok)
     accepted = sum(m["judge_accepts_positives"] for m in ok)
     judged_negatives = sum(m["judged_negatives"] for m in ok)
@@ -229,4 +244,5 @@ def _judge_summary(ok: list[dict], cpu: np.ndarray) -> dict[str, Any]:
         "judge_cpu_seconds": sum(
             m["judge_cpu_seconds_positives"] + m["judge_cpu_seconds_negatives"] for m in ok
         ),
+        "judge_errors": {m["object_id"]: m["judge_error"] for m in measured if "judge_error" in m},
     }

@@ -256,3 +256,16 @@ def test_the_fill_in_benchmark_runs_its_configurations_on_the_same_objects_and_j
     for wrong in ("spread", "ranked:recall", "ranked:votes:many", "ranked:votes:0"):
         with pytest.raises(ValueError, match="configuration"):
             parse_config(wrong, "votes", 24)
+
+
+def test_an_object_the_fill_in_benchmark_cannot_prepare_fails_alone(tmp_path):
+    from gmd.benchmarks.fill_in import _configs_task
+    from gmd.workers.corpus import CorpusEntry
+    from gmd.workers.params import JobParams
+
+    broken = tmp_path / "broken.obj"
+    broken.write_text("v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n")
+    jobs = {name: JobParams.of(fill_in=name).to_dict() for name in ("even", "ranked")}
+    rows = _configs_task(CorpusEntry("broken", str(broken)), jobs, str(tmp_path / "c"), 2, 0)
+    assert set(rows) == {"even", "ranked"}
+    assert all(r["status"] == "failed" and r["error"] for r in rows.values())
