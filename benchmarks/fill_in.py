@@ -22,22 +22,24 @@ import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 import numpy as np
 
 from gmd.benchmarks import children_cpu_seconds, machine
 from gmd.benchmarks.quality_labels import judge_sampled_grasps
 from gmd.benchmarks.quality_stats import wilson_interval
+from gmd.evaluator.fine import OPERATING_POINTS
 from gmd.evaluator.registry import cached_evaluator
 from gmd.workers.corpus import random_objects
+from gmd.workers.job import FillInName
 from gmd.workers.judge import JudgeParams
 from gmd.workers.objects import object_rng, prepare_entry
 from gmd.workers.params import JobParams
 from gmd.workers.pipeline import process_object
 
-STRATEGIES = ("even", "ranked")
-OPERATING_POINTS = ("votes", "precision", "training")
+# The job spec's choices, not copies of them.
+STRATEGIES = get_args(FillInName)
 
 
 def parse_config(text: str, operating_point: str, budget: int) -> dict[str, Any]:

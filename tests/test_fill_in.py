@@ -167,3 +167,13 @@ def test_the_training_point_keeps_every_votes_positive_and_more(private_cache):
     # The shipped evaluator's votes need a mean probability of at least 0.82, whose quality
     # is above the training point's threshold: the training point keeps a superset.
     assert kept["votes"] <= kept["training"] and len(kept["training"]) > len(kept["votes"])
+
+
+def test_the_job_specs_operating_points_are_the_fine_models():
+    from typing import get_args
+
+    from gmd.evaluator.fine import OPERATING_POINTS
+    from gmd.workers.job import OperatingPoint
+
+    # Written twice so that the spec imports no model: this keeps the two lists one.
+    assert get_args(OperatingPoint) == OPERATING_POINTS
