@@ -95,11 +95,21 @@ function detail(job) {
 
 // Drawing a sample image costs the server a render, so the images need the API token
 // (typed below the samples, kept in this tab's session storage as on the labelling page).
+const TOKEN_PROMPT = "<p class='muted'>enter the API token to see sample images</p>";
 function token() {
   return sessionStorage.getItem("gmd-token");
 }
 
-async function samples(jobId) {
+// Refreshes come from several streams at once; the samples box is redrawn by one call at a
+// time, in order, so that a late answer from before the first shard cannot replace a newer
+// state (such as the prompt for the token) after the job's last refresh.
+let drawing = Promise.resolve();
+function samples(jobId) {
+  drawing = drawing.then(() => drawSamples(jobId)).catch(() => {});
+  return drawing;
+}
+
+async function drawSamples(jobId) {
   const response = await fetch(`/v1/jobs/${jobId}/previews?limit=8`);
   if (!response.ok) return;
   const previews = await response.json();
@@ -107,6 +117,10 @@ async function samples(jobId) {
   const shown = new Set([...box.querySelectorAll("img")].map((img) => img.dataset.url));
   if (previews.count === 0 && !shown.size) {
     box.innerHTML = "<p class='muted'>no committed shard yet</p>";
+    return;
+  }
+  if (!token()) {
+    box.innerHTML = TOKEN_PROMPT;
     return;
   }
   box.querySelector("p")?.remove();
@@ -118,10 +132,9 @@ async function samples(jobId) {
     img.dataset.url = preview.url;
     figure.querySelector("figcaption").textContent = `${preview.object_id} · ${preview.shard_id}`;
     box.appendChild(figure);
-    const headers = token() ? { Authorization: `Bearer ${token()}` } : {};
-    const picture = await fetch(preview.url, { headers });
+    const picture = await fetch(preview.url, { headers: { Authorization: `Bearer ${token()}` } });
     if (picture.status === 401) {
-      box.innerHTML = "<p class='muted'>enter the API token to see sample images</p>";
+      box.innerHTML = TOKEN_PROMPT; // a wrong or revoked token
       return;
     }
     if (!picture.ok) {
