@@ -263,17 +263,22 @@ class FineModel(ClassifierMixin, BaseEstimator):
 
     def accept_at(self, p_xgb: np.ndarray, p_svm: np.ndarray, point: str) -> np.ndarray:
         """(n,) bool, the verdict at the operating point ``point`` (``OPERATING_POINTS``)."""
+        self.check_operating_point(point)
         if point == "votes":
             return self.accept(p_xgb, p_svm)
-        points = getattr(self, "operating_points_", None)
+        return self.quality(p_xgb, p_svm) >= self.operating_points_[point]
+
+    def check_operating_point(self, point: str) -> None:
+        """Raise ValueError, saying what to do, unless this model offers ``point``: every
+        model has ``votes``; ``precision`` and ``training`` need a calibration (models saved
+        before issue 31 have none)."""
         if point not in OPERATING_POINTS:
             raise ValueError(f"operating point {point!r}: choose one of {OPERATING_POINTS}")
-        if points is None:
+        if point != "votes" and getattr(self, "operating_points_", None) is None:
             raise ValueError(
                 f"this evaluator has no calibrated quality, so no {point!r} operating point: "
                 "train it again (gmd train-evaluator) or use the 'votes' point"
             )
-        return self.quality(p_xgb, p_svm) >= points[point]
 
     def model_probabilities(self, X) -> tuple[np.ndarray, np.ndarray]:
         """Each model's probability of the positive class: ``(p_xgb, p_svm)``, (n,) each."""

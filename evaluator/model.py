@@ -52,7 +52,7 @@ from gmd.evaluator.directory import (
     skops_types,
     verified_manifest,
 )
-from gmd.evaluator.fine import OPERATING_POINTS, FineModel
+from gmd.evaluator.fine import FineModel
 from gmd.evaluator.lazy import walk
 from gmd.evaluator.tree import LEAF, CostSensitiveTreeClassifier
 from gmd.schema.files import sha256_file, staged
@@ -231,6 +231,13 @@ class Evaluator(ClassifierMixin, BaseEstimator):
         check_is_fitted(self, "tree_")
         return self.tree_.predict(X) == 1
 
+    def check_operating_point(self, operating_point: str) -> None:
+        """ValueError unless this evaluator can label at ``operating_point``
+        (``fine.OPERATING_POINTS``; the quality points need a calibration): a job checks
+        it before its first object."""
+        check_is_fitted(self, "fine_")
+        self.fine_.check_operating_point(operating_point)
+
     def decide(
         self,
         metrics: MetricSource | np.ndarray,
@@ -247,14 +254,11 @@ class Evaluator(ClassifierMixin, BaseEstimator):
         already knows of each, and the labels of the rounds before), the others left
         ``UNLABELLED``. With ``sequential``, a source that can run its noisy trials one draw
         at a time (``SettlingSource``, the worker's store) stops them for a grasp once its
-        verdict is settled. ``operating_point`` (``OPERATING_POINTS``) is the fine verdict's
+        verdict is settled. ``operating_point`` (``fine.OPERATING_POINTS``) is the fine verdict's
         rule: the two votes, or a threshold on the calibrated quality.
         """
         check_is_fitted(self, "tree_")
-        if operating_point not in OPERATING_POINTS:
-            raise ValueError(
-                f"operating point {operating_point!r}: choose one of {OPERATING_POINTS}"
-            )
+        self.check_operating_point(operating_point)
         fine = self.fine_
 
         def accept_vectors(vectors: np.ndarray) -> np.ndarray:

@@ -65,6 +65,9 @@ class ProvisionalRule:
     def __init__(self, friction: float = 0.8):
         self.friction = friction
 
+    def check_operating_point(self, operating_point: str) -> None:
+        """Every point is accepted: the rule has no graded score and ignores it."""
+
     def decide(
         self,
         metrics: MetricSource | np.ndarray,

@@ -33,6 +33,8 @@ class Decider(Protocol):
     evaluator_id_: str
     content_hash_: str
 
+    def check_operating_point(self, operating_point: str) -> None: ...
+
     def decide(
         self,
         metrics: MetricSource | np.ndarray,

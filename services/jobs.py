@@ -17,9 +17,17 @@ from gmd.workers.params import JobParams
 
 def job_evaluator(params: JobParams, registry: Path | None = None) -> tuple[dict, Decider]:
     """The evaluator a job labels with, loaded afresh and verified, and what the dataset
-    records of it (``gmd.evaluator.registry``)."""
+    records of it (``gmd.evaluator.registry``).
+
+    Raises
+    ------
+    ValueError
+        when it cannot label at the job's operating point (an evaluator trained before the
+        calibrated quality): the job fails before its first object, not object by object.
+    """
     name = params.spec.evaluator
     decider = load_evaluator(name, registry, params.gripper.friction)
+    decider.check_operating_point(params.spec.operating_point)
     return evaluator_record(name, decider, registry), decider
 
 

@@ -446,11 +446,20 @@ def test_an_evaluator_without_a_calibration_keeps_its_votes_and_says_so(trained,
     X = expert_metrics(table)
     old = clone(evaluator).fit(X, table.column("label").to_numpy())
     del old.fine_.calibration_, old.fine_.operating_points_
-    loaded = Evaluator.load(old.save(tmp_path / "before-issue-31"))
+    saved = old.save(tmp_path / "before-issue-31")
+    loaded = Evaluator.load(saved)
     votes = loaded.decide(X)
     assert np.isnan(votes.quality).all() and votes.label.sum() > 0
     with pytest.raises(ValueError, match="no calibrated quality"):
         loaded.decide(X, operating_point="training")
+    # A job at a quality point is refused before its first object, not object by object.
+    from gmd.services.jobs import job_evaluator
+    from gmd.workers.params import JobParams
+
+    job_evaluator(JobParams.of(evaluator=str(saved), operating_point="votes"))
+    with pytest.raises(ValueError, match="no calibrated quality"):
+        job_evaluator(JobParams.of(evaluator=str(saved), operating_point="precision"))
+    job_evaluator(JobParams.of(evaluator="provisional", operating_point="training"))
 
 
 def test_the_shipped_evaluators_training_point_finds_the_judges_share_of_positives():
