@@ -452,6 +452,14 @@ def _fill_in_parser(kinds) -> None:
         help="the judge attempts up to N kept positives and N negatives per object and "
         "configuration (0: none)",
     )
+    fill_in.add_argument(
+        "--judge-probe",
+        type=int,
+        default=0,
+        metavar="K",
+        help="the judge also attempts K of each object's coarse positives, to count the "
+        "objects where it finds a positive at all (0: none)",
+    )
     fill_in.add_argument("--workers", type=int, default=2, help="processes at a time (2)")
     fill_in.add_argument("--grid-step", type=float, default=None, help="metres (job default)")
     fill_in.add_argument("--angles", type=int, default=None, help="angles (job default)")
@@ -466,8 +474,16 @@ def _fill_in(args) -> int:
     strategies = tuple(s for s in args.strategies.split(",") if s)
     if not strategies:
         raise ValueError("--strategies names at least one configuration")
-    if args.count < 1 or args.workers < 1 or args.budget < 1 or args.judge < 0:
-        raise ValueError("--count, --workers and --budget must be at least 1, --judge at least 0")
+    if (
+        args.count < 1
+        or args.workers < 1
+        or args.budget < 1
+        or min(args.judge, args.judge_probe) < 0
+    ):
+        raise ValueError(
+            "--count, --workers and --budget must be at least 1, --judge and --judge-probe at "
+            "least 0"
+        )
     report = bench_fill_in(
         args.first,
         args.count,
@@ -478,6 +494,7 @@ def _fill_in(args) -> int:
         angles=args.angles,
         operating_point=args.operating_point,
         judge_sample=args.judge,
+        judge_probe=args.judge_probe,
     )
     if args.out:
         atomic_write_json(Path(args.out), report)

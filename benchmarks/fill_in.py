@@ -12,6 +12,11 @@ With ``judge_sample`` the MuJoCo judge attempts up to that many of each object's
 positives and as many kept negatives per configuration (seeded, the judge's own 20 noisy
 attempts, positive at 80 %), outside the timed work: the confirmed positives are estimated
 per object as its positives times the share of its judged ones the judge accepts.
+
+With ``judge_probe`` the judge also attempts that many of each object's coarse positives
+(the candidates the cheap screen passes, drawn evenly, seeded), whatever any configuration
+keeps: an object where it accepts one, or accepts a kept positive of any configuration, is
+one "where the judge finds a positive", the objects issue 31's density goals count.
 """
 
 from __future__ import annotations
@@ -29,14 +34,16 @@ import numpy as np
 from gmd.benchmarks import children_cpu_seconds, machine
 from gmd.benchmarks.quality_labels import judge_sampled_grasps
 from gmd.benchmarks.quality_stats import wilson_interval
+from gmd.evaluator.decision import COARSE
 from gmd.evaluator.fine import OPERATING_POINTS
 from gmd.evaluator.registry import cached_evaluator
+from gmd.schema.conventions import wrap_angle
 from gmd.workers.corpus import random_objects
 from gmd.workers.job import FillInName
 from gmd.workers.judge import JudgeParams
-from gmd.workers.objects import object_rng, prepare_entry
+from gmd.workers.objects import object_metrics, object_rng, prepare_entry
 from gmd.workers.params import JobParams
-from gmd.workers.pipeline import process_object
+from gmd.workers.pipeline import label_grasps, process_object
 
 # The job spec's choices, not copies of them.
 STRATEGIES = get_args(FillInName)
@@ -71,7 +78,7 @@ def parse_config(text: str, operating_point: str, budget: int) -> dict[str, Any]
 
 
 def _configs_task(
-    entry, jobs: dict[str, dict], cache_dir: str, judge_sample: int, seed: int
+    entry, jobs: dict[str, dict], cache_dir: str, judge_sample: int, seed: int, probe: int = 0
 ) -> dict[str, dict]:
     """One object under each configuration's job, in this process: kept positives, CPU-s,
     and the judge's verdicts on a sample of them. The object is prepared first, untimed, so
@@ -110,7 +117,39 @@ def _configs_task(
             except Exception as error:  # the judge cannot build this object: none judged
                 judged = {"judge_error": f"{type(error).__name__}: {error}"}
             out[name].update(judged)
+    if probe:
+        try:
+            probed = _probe(
+                entry, JobParams.from_dict(next(iter(jobs.values()))), cache_dir, probe, seed
+            )
+        except Exception as error:  # as for the judged samples: this object probes nothing
+            probed = {"probe_error": f"{type(error).__name__}: {error}"}
+        for row in out.values():
+            row.update(probed)
     return out
+
+
+def _probe(entry, params: JobParams, cache_dir: str, probe: int, seed: int) -> dict[str, Any]:
+    """The judge's verdicts on up to ``probe`` of one object's coarse positives, drawn evenly
+    (untimed: the question is whether the object has positives the judge confirms at all)."""
+    found = object_metrics(entry, params, Path(cache_dir))
+    decider = cached_evaluator(params.spec.evaluator, None, params.gripper.friction)
+    passed = np.flatnonzero(label_grasps(found.store, params, decider).stage != COARSE)
+    rng = object_rng(seed, f"fill-in-probe:{entry.object_id}")
+    chosen = np.sort(rng.choice(passed, min(probe, len(passed)), replace=False))
+    candidates = found.candidates
+    poses = np.column_stack([candidates.centers[chosen], wrap_angle(candidates.phis[chosen])])
+    judge = JudgeParams()
+    rates = (
+        judge_sampled_grasps(entry, params, judge, cache_dir, poses, seed)
+        if len(chosen)
+        else np.zeros(0)
+    )
+    return {
+        "coarse_positives": int(len(passed)),
+        "probe_judged": int(len(chosen)),
+        "probe_accepts": int(np.sum(rates >= judge.success_threshold)),
+    }
 
 
 def _judged(entry, params, grasps, cache_dir, sample, seed) -> dict[str, Any]:
@@ -147,6 +186,7 @@ def bench_fill_in(
     angles: int | None = None,
     operating_point: str = "votes",
     judge_sample: int = 0,
+    judge_probe: int = 0,
 ) -> dict[str, Any]:
     """random_urdfs ``first`` to ``first + count - 1`` under each configuration
     (``strategies``, module docstring), at the job's defaults (the paper's density) unless
@@ -165,8 +205,18 @@ def bench_fill_in(
         tempfile.TemporaryDirectory(prefix="gmd-bench-cache-") as cache,
         ProcessPoolExecutor(workers, mp_context=context) as pool,
     ):
-        futures = [pool.submit(_configs_task, e, jobs, cache, judge_sample, seed) for e in entries]
+        futures = [
+            pool.submit(_configs_task, e, jobs, cache, judge_sample, seed, judge_probe)
+            for e in entries
+        ]
         rows = [f.result() for f in futures]
+    # Objects where the judge accepts a grasp: a probed coarse positive or any kept positive.
+    found = {
+        m["object_id"]
+        for row in rows
+        for m in row.values()
+        if m.get("probe_accepts", 0) or m.get("judge_accepts_positives", 0)
+    }
     report: dict[str, Any] = {
         "benchmark": "fill-in",
         "machine": machine(),
@@ -175,19 +225,35 @@ def bench_fill_in(
             exclude={"fill_in", "operating_point", "fill_in_budget"}
         ),
         "judge_sample": judge_sample,
+        "judge_probe": judge_probe,
         "wall_seconds": time.perf_counter() - started,
         "strategies": {
-            name: _summary(config, entries, [row[name] for row in rows], judge_sample)
+            name: _summary(config, entries, [row[name] for row in rows], judge_sample, found)
             for name, config in configs.items()
         },
     }
+    if judge_probe:
+        probed = [row[next(iter(configs))] for row in rows]
+        report["probe"] = {
+            "objects_probed": sum("probe_judged" in m for m in probed),
+            "objects_where_the_judge_finds_a_positive": len(found),
+            "probe_accepts_share": _share(
+                sum(m.get("probe_accepts", 0) for m in probed),
+                sum(m.get("probe_judged", 0) for m in probed),
+            ),
+            "errors": {m["object_id"]: m["probe_error"] for m in probed if "probe_error" in m},
+        }
     if len(strategies) == 2:
         a, b = (report["strategies"][s]["positives_per_object"]["total"] for s in strategies)
         report[f"positives_{strategies[1]}_over_{strategies[0]}"] = b / a if a else None
     return report
 
 
-def _summary(config, entries, measured, judge_sample) -> dict[str, Any]:
+def _share(part: int, whole: int) -> float | None:
+    return part / whole if whole else None
+
+
+def _summary(config, entries, measured, judge_sample, found: set[str]) -> dict[str, Any]:
     ok = [m for m in measured if m["status"] == "ok"]
     positives = np.array([m["positives"] for m in ok], np.int64)
     cpu = np.array([m["cpu_seconds"] for m in ok])
@@ -213,7 +279,31 @@ def _summary(config, entries, measured, judge_sample) -> dict[str, Any]:
     }
     if judge_sample:
         summary["judge"] = _judge_summary(ok, cpu)
+    if found:
+        summary["where_the_judge_finds_a_positive"] = _density(
+            [m for m in ok if m["object_id"] in found]
+        )
     return summary
+
+
+def _density(measured: list[dict]) -> dict[str, Any]:
+    """Issue 31's density figures over the objects where the judge finds a positive: kept
+    positives an object (each in every view, so an image's too) and the confirmed estimate."""
+    positives = np.array([m["positives"] for m in measured], np.int64)
+    confirmed = [
+        m["positives"] * m["judge_accepts_positives"] / m["judged_positives"]
+        if m.get("judged_positives")
+        else 0.0
+        for m in measured
+    ]
+    return {
+        "objects": len(measured),
+        "positives_per_object_median": float(np.median(positives)),
+        "objects_without_positive": int((positives == 0).sum()),
+        "objects_with_at_least_5": int((positives >= 5).sum()),
+        "confirmed_per_object_median": float(np.median(confirmed)),
+        "objects_without_confirmed_positive": int(sum(c == 0 for c in confirmed)),
+    }
 
 
 def _judge_summary(measured: list[dict], cpu: np.ndarray) -> dict[str, Any]:

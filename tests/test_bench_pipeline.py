@@ -234,8 +234,14 @@ def test_the_fill_in_benchmark_runs_its_configurations_on_the_same_objects_and_j
         grid_step=0.02,
         angles=6,
         judge_sample=2,
+        judge_probe=2,
     )
     assert report["objects"] == ["random_urdfs/100/100.urdf", "random_urdfs/101/101.urdf"]
+    # The probe judges two coarse positives of each object, whatever a configuration keeps.
+    probe = report["probe"]
+    assert probe["objects_probed"] == 2 and probe["errors"] == {}
+    found = probe["objects_where_the_judge_finds_a_positive"]
+    assert 0 <= found <= 2
     for name, budget in (("even:votes", 8), ("ranked:training:6", 6)):
         measured = report["strategies"][name]
         assert measured["objects_ok"] == 2 and measured["failed"] == []
@@ -247,6 +253,8 @@ def test_the_fill_in_benchmark_runs_its_configurations_on_the_same_objects_and_j
         assert judge["judged_negatives"] == 4
         assert judge["judged_positives"] == sum(min(2, n) for n in measured["per_object"].values())
         assert judge["confirmed_positives_estimate"] <= measured["positives_per_object"]["total"]
+        # The density goals count only the objects where the judge accepted something.
+        assert measured.get("where_the_judge_finds_a_positive", {"objects": 0})["objects"] == found
     assert "positives_ranked:training:6_over_even:votes" in report
     assert parse_config("ranked", "precision", 30) == {
         "fill_in": "ranked",
