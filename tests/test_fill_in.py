@@ -123,7 +123,9 @@ def test_the_kept_negatives_have_a_floor_of_hard_ones_first(
 
 
 def test_the_fill_in_options_are_the_job_specs():
-    assert JobSpec().fill_in == "ranked" and JobSpec().negatives_floor == 16
+    # The defaults chosen by issue 31's 100-object run (BENCHMARKS.md).
+    assert JobSpec().fill_in == "even" and JobSpec().negatives_floor == 16
+    assert JobSpec().operating_point == "votes" and JobSpec().fill_in_budget == 24
     with pytest.raises(ValueError, match="fill_in"):
         JobSpec(fill_in="everywhere")
 
@@ -136,7 +138,10 @@ def test_a_job_stored_before_the_options_keeps_its_behaviour():
         del stored["spec"][option]
     legacy = JobParams.from_dict(stored)
     assert legacy.spec.fill_in == "even" and legacy.spec.negatives_floor == 0
-    assert JobParams.from_dict(JobParams.of().to_dict()).spec.fill_in == "ranked"
+    # A job stored with its options keeps them, whatever the defaults are now.
+    stored = JobParams.of(fill_in="ranked", negatives_floor=4).to_dict()
+    assert JobParams.from_dict(stored).spec.fill_in == "ranked"
+    assert JobParams.from_dict(stored).spec.negatives_floor == 4
 
 
 def test_the_training_point_keeps_every_votes_positive_and_more(private_cache):

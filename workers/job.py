@@ -19,7 +19,7 @@ from gmd.schema.metrics import resolve_groups
 from gmd.workers.gripper import PRESETS
 
 GripperName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
-FillInName = Literal["ranked", "even"]
+FillInName = Literal["even", "ranked"]
 # gmd.evaluator.fine.OPERATING_POINTS, written here so that the spec imports no model.
 OperatingPoint = Literal["votes", "precision", "training"]
 
@@ -86,8 +86,11 @@ class JobSpec(BaseModel):
         description="coarse positives per object labelled fully, chosen by --fill-in; the "
         "others are not kept; 0 for all",
     )
+    # Chosen by a rule fixed before the 100-object run of `gmd bench fill-in` (BENCHMARKS.md,
+    # issue 31): the least CPU per judge-confirmed positive among the configurations whose
+    # judged precision reaches 0.80. Only the even spread at `votes` did (0.96; ranked 0.79).
     fill_in: FillInName = Field(
-        default="ranked",
+        default="even",
         description="where the budget goes: 'ranked' (the likeliest coarse positives, then "
         "the neighbours of confirmed ones) or 'even' (spread over position and angle)",
     )
