@@ -1,6 +1,7 @@
 """The ``gmd`` command line: run and queue jobs, serve, pull, preview, export and verify.
 
-The evaluator's commands (``gmd.services.evaluator_cli``) register their own sub-commands,
+The evaluator's and the generated corpora's commands (``gmd.services.evaluator_cli``,
+``gmd.services.corpus_cli``) register their own sub-commands,
 and so do the commands of other packages through the entry point group ``gmd.commands``
 (``gmd bench``, from ``gmd.benchmarks``, which nothing of this package imports); this module
 dispatches.
@@ -21,7 +22,7 @@ import socket
 import sys
 from pathlib import Path
 
-from gmd.services import evaluator_cli
+from gmd.services import corpus_cli, evaluator_cli
 from gmd.services.job_options import add_job_options, corpus_spec, spec_from_args
 from gmd.services.output import result_stream
 from gmd.services.settings import Settings, load_settings
@@ -405,35 +406,6 @@ def _cmd_stats(args) -> int:
     return 0
 
 
-def _corpus_parser(commands) -> None:
-    corpus = commands.add_parser("corpus", help="generated corpora")
-    kinds = corpus.add_subparsers(dest="corpus_command", required=True)
-    generate = kinds.add_parser(
-        "generate",
-        help="write seeded, watertight meshes of controlled grasp difficulty",
-        description="Write a generated corpus: objects made of primitives, their recipes "
-        "(blob, handled, cup, lopsided, wide) and complexities in turn. The directory is a "
-        "corpus for gmd run.",
-    )
-    generate.add_argument("--kind", default="adversarial", help="adversarial (the default)")
-    generate.add_argument("--count", type=int, required=True, help="objects to write")
-    generate.add_argument("--seed", type=int, default=0)
-    generate.add_argument("--out", required=True, help="directory to write")
-    generate.set_defaults(handler=_cmd_corpus_generate)
-
-
-def _cmd_corpus_generate(args) -> int:
-    from gmd.workers.generated import MANIFEST, write_generated
-
-    out = write_generated(args.kind, args.count, args.seed, args.out)
-    recipes = json.loads((out / MANIFEST).read_text())["objects"]
-    counts = {
-        r: sum(o["recipe"] == r for o in recipes) for r in sorted({o["recipe"] for o in recipes})
-    }
-    print(json.dumps({"corpus": str(out.resolve()), "objects": len(recipes), "recipes": counts}))
-    return 0
-
-
 def _cmd_export(args) -> int:
     from gmd.schema.export import export_dataset
 
@@ -459,7 +431,7 @@ def build_parser() -> argparse.ArgumentParser:
     _export_parser(commands)
     _verify_parser(commands)
     _stats_parser(commands)
-    _corpus_parser(commands)
+    corpus_cli.register(commands)
     for entry_point in sorted(
         importlib.metadata.entry_points(group=COMMAND_GROUP), key=lambda e: e.name
     ):

@@ -7,8 +7,17 @@ import pytest
 
 from gmd.services.cli import main
 from gmd.workers.corpus import discover_corpus
-from gmd.workers.generated import MANIFEST, RECIPES, SIZE, adversarial_objects
-from gmd.workers.meshes import load_mesh
+from gmd.workers.generated import (
+    MANIFEST,
+    REALISTIC_SHORT_SIDE,
+    RECIPES,
+    SIZE,
+    adversarial_objects,
+    realistic_objects,
+)
+from gmd.workers.gripper import GripperSpec
+from gmd.workers.meshes import load_mesh, resting_rotation
+from gmd.workers.preparation import PrepareParams, prepare_object
 
 
 def test_generated_objects_are_watertight_sized_and_one_piece():
@@ -71,6 +80,48 @@ def test_a_generated_spec_names_kind_count_and_seed():
     assert GeneratedSpec.parse("demo") is None
     assert GeneratedSpec.parse("adversarial") == GeneratedSpec("adversarial", 20, 0)
     assert GeneratedSpec.parse("adversarial:7:3").name == "adversarial-n7-s3"
+    assert GeneratedSpec.parse("realistic:7:3").name == "realistic-n7-s3"
     for bad in ("adversarial:7:3:1", "adversarial:seven", "adversarial:0"):
         with pytest.raises(ValueError):
             GeneratedSpec.parse(bad)
+
+
+def test_realistic_objects_are_the_adversarial_shapes_spread_over_the_opening():
+    realistic, adversarial = realistic_objects(10, seed=3), adversarial_objects(10, seed=3)
+    shares = [o.short_side_share for o in realistic]
+    low, high = REALISTIC_SHORT_SIDE
+    assert all(low <= s <= high for s in shares) and max(shares) - min(shares) > 0.3
+    opening = GripperSpec().max_opening
+    for real, shape, share in zip(realistic, adversarial, shares, strict=True):
+        # The same shape, only scaled, and its resting footprint's short side at its share.
+        factor = real.mesh.extents.max() / shape.mesh.extents.max()
+        assert np.allclose(real.mesh.vertices, shape.mesh.vertices * factor)
+        rested = real.mesh.copy().apply_transform(resting_rotation(real.mesh))
+        assert rested.extents[:2].min() == pytest.approx(share * opening, rel=1e-6)
+        assert real.recipe == shape.recipe and real.mesh.is_watertight
+
+
+@pytest.mark.parametrize(
+    ("extents", "fit_fraction", "scale"),
+    [
+        ((0.03, 0.04, 0.2), 0.8, 1.0),  # longer than the opening, its footprint fits: kept
+        ((0.12, 0.15, 0.03), 0.8, 0.08 / 0.12),  # a footprint too wide: shrunk to fit
+    ],
+)
+def test_a_target_size_of_zero_keeps_each_meshs_own_size(
+    write_box, private_cache, extents, fit_fraction, scale
+):
+    loaded = load_mesh(write_box(extents=extents))
+    params = PrepareParams(target_size=0.0, fit_fraction=fit_fraction)
+    prepared = prepare_object(loaded, GripperSpec(), params, private_cache)
+    assert prepared.scale == pytest.approx(scale)
+    # (the resting pose is found numerically: a box rests a hair off its axes)
+    assert prepared.mesh.extents.max() == pytest.approx(max(extents) * scale, rel=1e-3)
+
+
+def test_a_target_size_is_zero_or_above_five_millimetres():
+    from gmd.workers.job import JobSpec
+
+    assert JobSpec(target_size=0).target_size == 0
+    with pytest.raises(ValueError, match="target_size"):
+        JobSpec(target_size=0.004)

@@ -9,6 +9,7 @@ booleans through trimesh), so every mesh is watertight by construction.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -16,12 +17,19 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-KINDS = ("adversarial",)
+from gmd.workers.gripper import PRESETS
+from gmd.workers.meshes import resting_rotation
+
+KINDS = ("adversarial", "realistic")
 # Difficulty classes, easiest first; each object of an adversarial corpus takes one, in turn.
 RECIPES = ("blob", "handled", "cup", "lopsided", "wide")
 COMPLEXITY = (1, 2, 3, 4)  # primitives beyond the recipe's body
 SIZE = 0.10  # m, the longest side of a generated object before preparation scales it
 MANIFEST = "generated.json"  # not a corpus manifest: the directory itself is the corpus
+# The realistic kind's sizes: the resting footprint's short side as a share of the default
+# gripper's opening, drawn uniformly, the long side free to exceed the opening. Objects
+# scaled to the opening make top-down grasps easy or hard whatever their shape.
+REALISTIC_SHORT_SIDE = (0.2, 0.9)
 
 
 @dataclass(frozen=True)
@@ -33,13 +41,17 @@ class GeneratedObject:
     name : file stem, unique within the corpus
     recipe : one of RECIPES, the difficulty class
     complexity : int, primitives added to the recipe's body
-    mesh : trimesh.Trimesh, watertight, longest side SIZE
+    mesh : trimesh.Trimesh, watertight, longest side SIZE (``adversarial``) or at its
+        realistic size (``realistic``), metres
+    short_side_share : float, the realistic kind's footprint short side over the opening;
+        None for the adversarial kind
     """
 
     name: str
     recipe: str
     complexity: int
     mesh: object
+    short_side_share: float | None = None
 
 
 def _primitive(rng: np.random.Generator, scale: float):
@@ -122,6 +134,25 @@ def adversarial_objects(count: int, seed: int) -> list[GeneratedObject]:
     return objects
 
 
+def realistic_objects(
+    count: int, seed: int, opening: float = PRESETS["default"].max_opening
+) -> list[GeneratedObject]:
+    """The shapes of ``adversarial_objects(count, seed)`` at realistic sizes: each scaled
+    so that its resting footprint's short side is a share of ``opening`` drawn uniformly
+    from ``REALISTIC_SHORT_SIDE`` (a generator of its own, so the shapes stay those of the
+    adversarial kind and the two kinds compare shape for shape). Prepare them with
+    ``target_size`` 0 so that they keep these sizes."""
+    sizes = np.random.default_rng([seed, KINDS.index("realistic")])
+    objects = []
+    for shape in adversarial_objects(count, seed):
+        share = float(sizes.uniform(*REALISTIC_SHORT_SIDE))
+        mesh = shape.mesh.copy()
+        footprint = mesh.copy().apply_transform(resting_rotation(mesh)).extents[:2].min()
+        mesh.apply_scale(share * opening / float(footprint))
+        objects.append(dataclasses.replace(shape, mesh=mesh, short_side_share=share))
+    return objects
+
+
 def write_generated(kind: str, count: int, seed: int, out: str | Path) -> Path:
     """Write a generated corpus into ``out``: one OBJ per object, and ``generated.json``
     (kind, seed, and per object its file, recipe and complexity). The directory is the
@@ -131,9 +162,10 @@ def write_generated(kind: str, count: int, seed: int, out: str | Path) -> Path:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     entries = []
-    for obj in adversarial_objects(count, seed):
+    made = adversarial_objects if kind == "adversarial" else realistic_objects
+    for obj in made(count, seed):
         obj.mesh.export(out / f"{obj.name}.obj")
-        record = {k: v for k, v in asdict(obj).items() if k != "mesh"}
+        record = {k: v for k, v in asdict(obj).items() if k != "mesh" and v is not None}
         entries.append({"path": f"{obj.name}.obj", **record})
     manifest = {"kind": kind, "seed": seed, "count": count, "objects": entries}
     (out / MANIFEST).write_text(json.dumps(manifest, indent=2))

@@ -63,9 +63,10 @@ class JobSpec(BaseModel):
     image_size: int = Field(default=600, ge=32, le=2048, description="image side, pixels")
     target_size: float = Field(
         default=0.12,
-        gt=0.005,
+        ge=0.0,
         le=1.0,
-        description="metres, the longest side objects are scaled to",
+        description="metres, the longest side objects are scaled to; 0 keeps each mesh's "
+        "own size (its units read as metres), shrunk only where it cannot fit the gripper",
     )
     gripper: GripperName = Field(default="default", description="gripper preset")
     seed: int = Field(
@@ -126,6 +127,12 @@ class JobSpec(BaseModel):
         "candidate: 'priori', 'posteriori', 'all' or group names, comma-separated",
         json_schema_extra={"local": True, "metavar": "GROUPS"},
     )
+
+    @model_validator(mode="after")
+    def _a_graspable_size(self) -> JobSpec:
+        if 0 < self.target_size <= 0.005:
+            raise ValueError("target_size is 0 (each mesh's own size) or above 0.005 m")
+        return self
 
     @model_validator(mode="after")
     def _one_group_choice(self) -> JobSpec:

@@ -163,3 +163,16 @@ def load_mesh(path: str | Path, limits: LoadLimits = LoadLimits()) -> LoadedMesh
     if hull_volume < (limits.min_extent**3):
         raise MeshRejected("mesh has zero volume (flat or degenerate)")
     return LoadedMesh(mesh, str(path), content_hash(mesh_path, scale), scale)
+
+
+def resting_rotation(mesh) -> np.ndarray:
+    """(4, 4) float64, the rotation into the mesh's most probable stable pose (no
+    translation); the identity where the pose cannot be computed."""
+    try:
+        transforms, probabilities = trimesh.poses.compute_stable_poses(mesh, n_samples=1)
+        rest = transforms[int(np.argmax(probabilities))]
+    except Exception:  # qhull or the sampler can fail on thin shapes; fall back to as-is
+        rest = np.eye(4)
+    rest = rest.copy()
+    rest[:3, 3] = 0.0
+    return rest

@@ -21,7 +21,7 @@ import trimesh
 from gmd.schema.files import staged
 from gmd.workers.gripper import GripperSpec
 from gmd.workers.job import JOB_DEFAULTS
-from gmd.workers.meshes import LoadedMesh, MeshRejected
+from gmd.workers.meshes import LoadedMesh, MeshRejected, resting_rotation
 from gmd.workers.physics import world_for
 
 CACHE_VERSION = "1"
@@ -83,17 +83,12 @@ def _cache_key(loaded: LoadedMesh, params: PrepareParams, gripper: GripperSpec) 
 
 
 def _resting_frame(mesh, params: PrepareParams, gripper: GripperSpec) -> tuple[np.ndarray, float]:
-    """Rotation into the most probable stable pose and the scale to graspable size."""
-    try:
-        transforms, probabilities = trimesh.poses.compute_stable_poses(mesh, n_samples=1)
-        rest = transforms[int(np.argmax(probabilities))]
-    except Exception:  # qhull or the sampler can fail on thin shapes; fall back to as-is
-        rest = np.eye(4)
-    rest = rest.copy()
-    rest[:3, 3] = 0.0
-    rested = mesh.copy().apply_transform(rest)
-    extents = rested.extents
-    scale = params.target_size / float(np.max(extents))
+    """Rotation into the most probable stable pose and the scale to graspable size: the
+    longest side to ``target_size`` (0: the mesh's own size, in metres), then smaller where
+    the footprint's short side would not fit ``fit_fraction`` of the opening."""
+    rest = resting_rotation(mesh)
+    extents = mesh.copy().apply_transform(rest).extents
+    scale = params.target_size / float(np.max(extents)) if params.target_size else 1.0
     footprint_short = float(np.min(extents[:2])) * scale
     limit = params.fit_fraction * gripper.max_opening
     if footprint_short > limit:
