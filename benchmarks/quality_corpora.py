@@ -14,7 +14,7 @@ from gmd.workers.corpus import (
     open_corpus,
     random_objects,
 )
-from gmd.workers.generated import GeneratedSpec, generated_recipes
+from gmd.workers.generated import GeneratedSpec, generated_groups
 
 
 def experiment_corpus(spec: str, corpora_dir: str | Path) -> dict[str, tuple[CorpusEntry, str]]:
@@ -47,11 +47,11 @@ def experiment_corpus(spec: str, corpora_dir: str | Path) -> dict[str, tuple[Cor
         generated = GeneratedSpec.parse(part)
         if generated is not None:
             directory = generated.write(corpora_dir)
-            recipes = generated_recipes(directory)
+            groups = generated_groups(directory)
             for entry in discover_corpus(directory):
                 add(
                     dataclasses.replace(entry, object_id=f"{generated.name}/{entry.object_id}"),
-                    recipes.get(entry.object_id, generated.kind),
+                    groups.get(entry.object_id, generated.kind),
                 )
         elif part.startswith("random_urdfs:"):
             try:
@@ -68,10 +68,10 @@ def experiment_corpus(spec: str, corpora_dir: str | Path) -> dict[str, tuple[Cor
         else:
             located = Path(locate_corpus(part))
             name = located.name if located.is_dir() else located.stem
-            recipes = generated_recipes(located) if located.is_dir() else {}
+            groups = generated_groups(located) if located.is_dir() else {}
             for entry in open_corpus(part):
                 add(
                     dataclasses.replace(entry, object_id=f"{name}/{entry.object_id}"),
-                    recipes.get(entry.object_id, name),
+                    groups.get(entry.object_id, name),
                 )
     return objects

@@ -357,6 +357,9 @@ def test_experiment_corpora_name_generated_objects_by_their_corpus(tmp_path):
     by_directory = experiment_corpus(str(tmp_path / "adversarial-n3-s6"), tmp_path)
     assert list(by_directory.values())[2][1] == "handled"
     assert list(by_directory)[0] == "adversarial-n3-s6/blob-0000.obj"
+    # Realistic sizes are a group of their own, recipe by recipe.
+    realistic = experiment_corpus("realistic:2:7", tmp_path)
+    assert [group for _, group in realistic.values()] == ["realistic/blob", "realistic/handled"]
     assert list(experiment_corpus("random_urdfs:100:2", tmp_path)) == [
         "random_urdfs/100/100.urdf",
         "random_urdfs/101/101.urdf",

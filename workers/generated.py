@@ -217,9 +217,13 @@ class GeneratedSpec:
         return write_generated(self.kind, self.count, self.seed, out)
 
 
-def generated_recipes(directory: str | Path) -> dict[str, str]:
-    """File name to recipe of a generated corpus (empty for a directory that is not one)."""
+def generated_groups(directory: str | Path) -> dict[str, str]:
+    """File name to group of a generated corpus (empty for a directory that is not one):
+    its recipe, prefixed by the kind for the realistic kind (``realistic/cup``), so that an
+    experiment reports the sizes apart."""
     manifest = Path(directory) / MANIFEST
     if not manifest.exists():
         return {}
-    return {o["path"]: o["recipe"] for o in json.loads(manifest.read_text())["objects"]}
+    recorded = json.loads(manifest.read_text())
+    prefix = "" if recorded.get("kind", "adversarial") == "adversarial" else f"{recorded['kind']}/"
+    return {o["path"]: prefix + o["recipe"] for o in recorded["objects"]}
