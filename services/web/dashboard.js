@@ -60,8 +60,13 @@ async function refresh(jobId) {
 function follow(job) {
   if (FINISHED.has(job.state)) {
     const stream = streams.get(job.id);
-    if (stream) stream.close();
-    streams.delete(job.id);
+    if (stream) {
+      stream.close();
+      streams.delete(job.id);
+      // The job may end without a last event (the periodic list saw it first): its
+      // samples are redrawn once more, so the box never stays at an earlier state.
+      if (job.id === selected) samples(job.id);
+    }
     return;
   }
   if (streams.has(job.id)) return;
