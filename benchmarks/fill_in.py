@@ -84,8 +84,9 @@ def _configs_task(
     and the judge's verdicts on a sample of them. The object is prepared first, untimed, so
     that no configuration pays for the cache; an object that cannot be prepared (a broken
     mesh) fails alone, with its reason, as a job's object does."""
+    first = JobParams.from_dict(next(iter(jobs.values())))
     try:
-        prepare_entry(entry, JobParams.from_dict(next(iter(jobs.values()))), Path(cache_dir))
+        prepare_entry(entry, first, Path(cache_dir))
     except Exception as error:  # the object's own failure, reported with the others
         failed = {
             "object_id": entry.object_id,
@@ -119,9 +120,7 @@ def _configs_task(
             out[name].update(judged)
     if probe:
         try:
-            probed = _probe(
-                entry, JobParams.from_dict(next(iter(jobs.values()))), cache_dir, probe, seed
-            )
+            probed = _probe(entry, first, cache_dir, probe, seed)
         except Exception as error:  # as for the judged samples: this object probes nothing
             probed = {"probe_error": f"{type(error).__name__}: {error}"}
         for row in out.values():
@@ -290,12 +289,7 @@ def _density(measured: list[dict]) -> dict[str, Any]:
     """Issue 31's density figures over the objects where the judge finds a positive: kept
     positives an object (each in every view, so an image's too) and the confirmed estimate."""
     positives = np.array([m["positives"] for m in measured], np.int64)
-    confirmed = [
-        m["positives"] * m["judge_accepts_positives"] / m["judged_positives"]
-        if m.get("judged_positives")
-        else 0.0
-        for m in measured
-    ]
+    confirmed = [_confirmed(m) for m in measured]
     return {
         "objects": len(measured),
         "positives_per_object_median": float(np.median(positives)),
@@ -304,6 +298,14 @@ def _density(measured: list[dict]) -> dict[str, Any]:
         "confirmed_per_object_median": float(np.median(confirmed)),
         "objects_without_confirmed_positive": int(sum(c == 0 for c in confirmed)),
     }
+
+
+def _confirmed(measured: dict) -> float:
+    """One object's confirmed positives, estimated: its kept positives times the share of
+    its judged ones the judge accepts (none judged, as where it kept none or the judge could
+    not build it: none confirmed)."""
+    judged = measured.get("judged_positives", 0)
+    return measured["positives"] * measured["judge_accepts_positives"] / judged if judged else 0.0
 
 
 def _judge_summary(measured: list[dict], cpu: np.ndarray) -> dict[str, Any]:
@@ -315,13 +317,7 @@ def _judge_summary(measured: list[dict], cpu: np.ndarray) -> dict[str, Any]:
     accepted = sum(m["judge_accepts_positives"] for m in ok)
     judged_negatives = sum(m["judged_negatives"] for m in ok)
     rejected = judged_negatives - sum(m["judge_accepts_negatives"] for m in ok)
-    # An object with no kept positive confirms none.
-    per_object = [
-        m["positives"] * m["judge_accepts_positives"] / m["judged_positives"]
-        if m["judged_positives"]
-        else 0.0
-        for m in ok
-    ]
+    per_object = [_confirmed(m) for m in ok]
     confirmed = float(sum(per_object))
     return {
         "judged_positives": judged,
