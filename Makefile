@@ -9,6 +9,9 @@ STAMP := $(VENV)/.installed
 EGL_PACKAGES := libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libopengl0 libgbm1 libglu1-mesa
 # Debian's Chromium: the browser tests of the dashboard and labelling page drive it.
 TEST_PACKAGES := chromium
+# Docker's engine, Compose and debootstrap: `make test-deploy` builds the image offline (a
+# base from Debian's packages, the locked wheels) and runs the compose stack.
+DEPLOY_PACKAGES := docker.io docker-compose debootstrap
 DEMO_OUT ?= demo-dataset
 # A 1 cm grid and 10 angles keep the demo to minutes on two cores; the paper's density is
 # `gmd run --demo` (5 mm, 20 angles), about 8x the candidates. Unlike a job's default (24
@@ -16,7 +19,7 @@ DEMO_OUT ?= demo-dataset
 # coarse positive, so that its few objects show their positives.
 DEMO_FLAGS ?= --grid-step 0.01 --angles 10 --fill-in-budget 0
 
-.PHONY: demo test test-fast lint format system-deps test-system-deps clean
+.PHONY: demo test test-fast test-deploy docker-daemon lint format system-deps test-system-deps clean
 
 demo: system-deps $(STAMP)
 	$(BIN)/gmd run --demo $(DEMO_FLAGS) --out $(DEMO_OUT)
@@ -28,6 +31,21 @@ test: system-deps test-system-deps lint
 # Everything but the slow families (the markers of pyproject.toml), on both cores.
 test-fast: system-deps lint
 	$(BIN)/pytest -m "not slow" -n 2 --dist loadgroup
+
+# The compose stack for real (tests/test_compose_stack.py): the image built offline, the
+# stack up with two workers, jobs over REST, a worker killed and the head restarted mid-job.
+test-deploy: docker-daemon $(STAMP)
+	deploy/build-offline.sh
+	$(BIN)/pytest -m deploy --durations=10 tests/test_compose_stack.py
+
+# Starts Docker's daemon when none answers (CI and a fresh machine have none running).
+docker-daemon:
+	$(call apt_install,$(DEPLOY_PACKAGES))
+	@docker info >/dev/null 2>&1 || { \
+		echo "starting dockerd (log: /tmp/gmd-dockerd.log)"; \
+		nohup dockerd --storage-driver=overlay2 >/tmp/gmd-dockerd.log 2>&1 & \
+		for i in $$(seq 60); do docker info >/dev/null 2>&1 && exit 0; sleep 1; done; \
+		tail -20 /tmp/gmd-dockerd.log; exit 1; }
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

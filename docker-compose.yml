@@ -49,11 +49,14 @@ services:
     ports:
       # The dashboard can run code on the cluster: this host only, and it asks for the token.
       - "127.0.0.1:8265:8265"
+    # Healthy while it answers and has a worker: a head whose workers never came back after
+    # a restart reports unhealthy instead of accepting work it cannot run.
     healthcheck:
-      test: ["CMD", "ray", "status", "--address=127.0.0.1:6379"]
+      test: ["CMD", "python", "-m", "gmd.services.ray_health", "--min-workers=1"]
       interval: 10s
-      timeout: 10s
-      retries: 12
+      timeout: 15s
+      retries: 3
+      start_period: 60s
     deploy:
       resources:
         limits: {cpus: "2", memory: 4g}
@@ -66,12 +69,14 @@ services:
     command: >
       ray start --address=ray-head:6379 --num-cpus=2 --object-store-memory=1610612736
       --disable-usage-stats --block
-    # A worker whose head restarted is refused by the new one and exits: it rejoins.
+    # A worker whose head restarted is refused by the new one and exits, as does one that
+    # started before the head answered: restarted, it joins (or rejoins) the head.
     restart: unless-stopped
     networks: [ray]
+    # Started, not healthy: the head is healthy only once a worker has joined it.
     depends_on:
       ray-head:
-        condition: service_healthy
+        condition: service_started
     deploy:
       resources:
         # Each of the num-cpus tasks may use LoadLimits().sandbox_memory_bytes (4 GiB) in its
@@ -97,6 +102,7 @@ services:
     restart: unless-stopped
     # The only service on both networks: it drives Ray and reads the job store.
     networks: [ray, api]
+    # A healthy head has workers: the coordinator's first job finds somewhere to run.
     depends_on:
       ray-head:
         condition: service_healthy

@@ -17,7 +17,7 @@ os.environ.setdefault("RAY_AUTH_MODE", "disabled")
 
 # The long families (pyproject.toml's markers); each of their tests is `slow` too, so that
 # `make test-fast` (-m "not slow") leaves them out and `make test` runs them.
-SLOW_FAMILIES = ("chaos", "soak", "browser", "fuzz", "bench", "cluster", "physics")
+SLOW_FAMILIES = ("chaos", "soak", "browser", "fuzz", "bench", "cluster", "physics", "deploy")
 
 
 def pytest_collection_modifyitems(items):

@@ -49,16 +49,21 @@ def test_compose_has_healthchecked_head_and_shared_volume():
     compose = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
     services = compose["services"]
     assert {"ray-head", "ray-worker", "coordinator", "api", "gmd-run"} <= set(services)
-    assert "healthcheck" in services["ray-head"]
-    worker_depends = services["ray-worker"]["depends_on"]["ray-head"]["condition"]
-    assert worker_depends == "service_healthy"
+    # The head is healthy once a worker joined it: workers wait only for it to start (or
+    # they would wait for themselves), the coordinator for it to be healthy.
+    assert "gmd.services.ray_health" in services["ray-head"]["healthcheck"]["test"]
+    depends = {
+        name: services[name]["depends_on"]["ray-head"]["condition"]
+        for name in ("ray-worker", "coordinator")
+    }
+    assert depends == {"ray-worker": "service_started", "coordinator": "service_healthy"}
     for service in services.values():
         assert "gmd-data:/data" in service["volumes"]
         assert service["shm_size"]
     assert "--num-cpus=0" in services["ray-head"]["command"]
     # The image installs exactly the runtime lock, so its Ray is the locked one.
     dockerfile = (ROOT / "deploy" / "Dockerfile").read_text()
-    assert "pip install -r requirements-runtime.lock" in dockerfile
+    assert re.search(r"pip install \$\{PIP_INDEX\} .*-r requirements-runtime\.lock", dockerfile)
 
 
 def _documents(name):
@@ -336,7 +341,7 @@ def test_dockerfile_ends_as_a_non_root_user_that_owns_what_it_writes():
     assert f"groupadd --gid {gid} gmd" in runs
     assert re.search(rf"useradd --uid {uid} --gid {gid} .*gmd", runs)
     assert re.search(rf"chown -R {uid}:{gid} /data /home/gmd", runs)
-    assert "pip install -r requirements-runtime.lock" in runs
+    assert "-r requirements-runtime.lock" in runs
 
 
 def _pods():
@@ -645,7 +650,7 @@ def test_the_image_and_the_makefile_install_the_same_system_libraries():
     lines = (ROOT / ".dockerignore").read_text().splitlines()
     ignored = [line.strip() for line in lines if line.strip() and not line.startswith("#")]
     assert ignored[0] == "*" and "!.git" not in ignored  # everything out, then what is used
-    copied = re.findall(r"^COPY (.+) \S+$", dockerfile, re.M)
+    copied = re.findall(r"^COPY (?!--from=)(.+) \S+$", dockerfile, re.M)  # not stage to stage
     for sources in copied:
         for source in sources.split():
             assert f"!{source}" in ignored, f"{source} is copied but left out of the context"
@@ -767,3 +772,34 @@ def test_the_image_copies_every_folder_of_the_package():
         for source in sources.split()
     }
     assert set(folders) <= copied, set(folders) - copied
+
+
+# What `ray status` printed on the image's Ray (2.60) for a head and one worker, with a
+# pending node added: the health check counts the nodes that are up, and only those.
+RAY_STATUS = """======== Autoscaler status: 2026-12-24 08:11:06.675084 ========
+Node status
+---------------------------------------------------------------
+Active:
+ 1 node_cc02e4fe54cea7923ba5219dd80ad300d0ade674b30039b3d0966751
+ 1 node_1e86bfefb8ed0d141abfdecd34ca5a0ac5e438e3a90bc05d22183a9b
+Pending:
+ 1 node_9a0e4fe54cea7923ba5219dd80ad300d0ade674b30039b3d0966751
+Recent failures:
+ (no failures)
+
+Resources
+---------------------------------------------------------------
+Total Usage:
+ 0.0/1.0 CPU
+"""
+
+
+def test_the_head_health_check_counts_the_nodes_that_are_up():
+    from gmd.services.ray_health import nodes_up
+
+    assert nodes_up(RAY_STATUS) == 2
+    head_alone = RAY_STATUS.replace(
+        " 1 node_1e86bfefb8ed0d141abfdecd34ca5a0ac5e438e3a90bc05d22183a9b\n", ""
+    )
+    assert nodes_up(head_alone) == 1
+    assert nodes_up("") == 0
