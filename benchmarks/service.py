@@ -416,21 +416,8 @@ def _service_jobs(
             check=True,
         )
         job_ids.append(json.loads(done.stdout[done.stdout.index("{") :])["job_id"])
-    gcs = free_port()
-    address = f"127.0.0.1:{gcs}"
-    # Ray's socket paths must stay short: a folder of our own under /tmp.
-    ray_temp = tempfile.mkdtemp(prefix="gmdray-", dir="/tmp")
-    head = subprocess.Popen(
-        [str(Path(sys.executable).parent / "ray"), "start", "--head", "--port", str(gcs)]
-        + ["--num-cpus", str(workers), "--object-store-memory", str(LOCAL_OBJECT_STORE_BYTES)]
-        + ["--include-dashboard=false", "--disable-usage-stats", "--temp-dir", ray_temp]
-        + ["--block"],  # stops what it started when it is terminated
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    head, address, ray_temp = _start_head(workers, env)
     try:
-        _wait_for_cluster(address, env)
         subprocess.run(
             [*gmd, "coordinator", "--once", "--address", address, "--db", url],
             env=env,
@@ -439,13 +426,7 @@ def _service_jobs(
             check=True,
         )
     finally:
-        head.terminate()
-        try:
-            head.wait(timeout=60)
-        except subprocess.TimeoutExpired:
-            head.kill()
-            head.wait()
-        shutil.rmtree(ray_temp, ignore_errors=True)
+        _stop_head(head, ray_temp)
     store = JobStore(url)
     costs = []
     for job_id, dataset in zip(job_ids, datasets, strict=True):
@@ -458,15 +439,60 @@ def _service_jobs(
     return costs[0], costs[1]
 
 
-def _wait_for_cluster(address: str, env: dict[str, str], seconds: float = 120.0) -> None:
-    """Until ``ray status`` answers for the cluster (as compose's health check asks)."""
+def _start_head(
+    workers: int, env: dict[str, str], attempts: int = 3
+) -> tuple[subprocess.Popen, str, str]:
+    """A Ray head with ``workers`` CPUs that answers ``ray status``: (process, address,
+    temp dir). A head that exits while starting (its free port taken meanwhile, say) is
+    tried again on a new port; its log says why the last one failed."""
+    ray = str(Path(sys.executable).parent / "ray")
+    for attempt in range(attempts):
+        address = f"127.0.0.1:{free_port()}"
+        # Ray's socket paths must stay short: a folder of our own under /tmp.
+        ray_temp = tempfile.mkdtemp(prefix="gmdray-", dir="/tmp")
+        log = Path(ray_temp) / "head.log"
+        with log.open("w") as sink:
+            head = subprocess.Popen(
+                [ray, "start", "--head", "--port", address.rsplit(":", 1)[1]]
+                + ["--num-cpus", str(workers)]
+                + ["--object-store-memory", str(LOCAL_OBJECT_STORE_BYTES)]
+                + ["--include-dashboard=false", "--disable-usage-stats", "--temp-dir", ray_temp]
+                + ["--block"],  # stops what it started when it is terminated
+                env=env,
+                stdout=sink,
+                stderr=subprocess.STDOUT,
+            )
+        if _wait_for_cluster(address, env, head):
+            return head, address, ray_temp
+        output = log.read_text()[-2000:]
+        _stop_head(head, ray_temp)
+        if attempt == attempts - 1:
+            raise RuntimeError(f"no Ray head came up in {attempts} tries; the last said:\n{output}")
+    raise AssertionError("unreachable")
+
+
+def _stop_head(head: subprocess.Popen, ray_temp: str) -> None:
+    head.terminate()
+    try:
+        head.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        head.kill()
+        head.wait()
+    shutil.rmtree(ray_temp, ignore_errors=True)
+
+
+def _wait_for_cluster(
+    address: str, env: dict[str, str], head: subprocess.Popen, seconds: float = 120.0
+) -> bool:
+    """Whether ``ray status`` answers for the cluster (as compose's health check asks)
+    within ``seconds``; False at once when the head process has exited."""
     ray = str(Path(sys.executable).parent / "ray")
     deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
+    while time.monotonic() < deadline and head.poll() is None:
         status = subprocess.run(
             [ray, "status", f"--address={address}"], env=env, capture_output=True, timeout=60
         )
         if status.returncode == 0:
-            return
+            return True
         time.sleep(1.0)
-    raise RuntimeError(f"the Ray cluster at {address} did not come up in {seconds:.0f} s")
+    return False
