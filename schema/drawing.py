@@ -11,6 +11,9 @@ from gmd.schema.reader import ImageRecord
 
 POSITIVE = (40, 200, 60)
 NEGATIVE = (220, 40, 40)
+# A scene's objects, tinted by their instance mask in turn: hues away from the grasps' green
+# and red.
+INSTANCE_TINTS = ((70, 130, 230), (230, 190, 40), (160, 90, 220), (40, 200, 210), (240, 130, 200))
 
 
 def depth_to_gray(depth: np.ndarray) -> np.ndarray:
@@ -40,10 +43,19 @@ def depth_to_gray(depth: np.ndarray) -> np.ndarray:
 
 
 def draw_record(record: ImageRecord, max_grasps: int = 25, seed: int = 0):
-    """A PIL image of ``record`` with up to ``max_grasps`` grasps of each label drawn."""
+    """A PIL image of ``record`` with up to ``max_grasps`` grasps of each label drawn; in a
+    scene each object is tinted by its instance mask."""
     from PIL import Image, ImageDraw
 
-    image = Image.fromarray(depth_to_gray(record.depth)).convert("RGB")
+    gray = depth_to_gray(record.depth)
+    pixels = np.repeat(gray[..., None], 3, axis=2)
+    if record.instance is not None:
+        tints = np.array(INSTANCE_TINTS, np.float64)
+        shown = record.instance > 0
+        tint = tints[(record.instance[shown].astype(int) - 1) % len(tints)]
+        # Half the tint, half the height's gray: the shape stays readable under the colour.
+        pixels[shown] = (0.5 * tint + 0.5 * pixels[shown]).astype(np.uint8)
+    image = Image.fromarray(pixels, "RGB")
     draw = ImageDraw.Draw(image)
     table = record.grasps
     labels = table.column("label").to_numpy()

@@ -179,7 +179,8 @@ GROUPS: tuple[GroupSpec, ...] = (
         "palm sweep the column above their footprint: a {footprint_grid} × "
         "{footprint_grid} ray grid over each finger's footprint and a {palm_grid} × "
         "{palm_grid} grid over the palm's find the highest surface below them (the table "
-        "is z = 0).",
+        "is z = 0). In a scene the surface is the object's and its neighbours': a "
+        "neighbour under a finger counts as the object does.",
         [
             (
                 "approach_clearance",
@@ -261,7 +262,10 @@ GROUPS: tuple[GroupSpec, ...] = (
         "its joint's range, the object moves faster than {max_object_speed} m/s, a finger "
         "sinks more than {max_penetration_mm} mm into it, or it rises more than "
         "{max_lift_ratio} times the hand: its outputs are null and `sim_success` is 0; the "
-        "objects table counts trials and invalid trials per object.",
+        "objects table counts trials and invalid trials per object. In a scene every "
+        "neighbour is a free body of the world: the approach starts above the highest of "
+        "them and fails on touching one, and a trial in which a neighbour moved more than "
+        "{neighbour_tolerance_cm} cm (dragged or lifted with the object) is a failure.",
         [
             (
                 "sim_success",

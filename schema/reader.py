@@ -28,11 +28,16 @@ class ImageRecord:
     ----------
     shard_id : str
     image_id : int, index of the image within its shard
-    object_id : str
+    object_id : str, the object the image shows (in a scene, its first object)
     depth : (h, w) float32, metres along the camera z axis, 0 where nothing was hit
     intrinsics : (3, 3) float64, pixels
     extrinsics : (4, 4) float64, world-to-camera, OpenCV convention
-    grasps : pyarrow.Table in GRASPS_SCHEMA, the rows of this image
+    grasps : pyarrow.Table in GRASPS_SCHEMA, the rows of this image (in a scene, every
+        object's)
+    scene_id : str, the scene the image is a view of; None for a single object
+    scene_objects : the scene's object ids: ``instance`` value j + 1 is scene_objects[j]
+    instance : (h, w) uint8, which object each pixel shows (0: the table); None for a
+        single object
     """
 
     shard_id: str
@@ -42,6 +47,9 @@ class ImageRecord:
     intrinsics: np.ndarray
     extrinsics: np.ndarray
     grasps: pa.Table
+    scene_id: str | None = None
+    scene_objects: tuple[str, ...] = ()
+    instance: np.ndarray | None = None
 
 
 class Dataset:
@@ -153,8 +161,11 @@ class ShardImages:
         self.shard_id = shard_id
         self.group = dataset.images_group(shard_id)
         self.grasps = dataset.grasps(shard_id)
-        self.object_ids = dataset.objects(shard_id).column("object_id").to_pylist()
+        objects = dataset.objects(shard_id)
+        self.object_ids = objects.column("object_id").to_pylist()
+        self.scene_ids = objects.column("scene_id").to_pylist()
         self.object_index = self.group["object_index"][...]
+        self.instance = self.group["instance"] if "instance" in self.group else None
         self.intrinsics = self.group["intrinsics"][...]
         self.extrinsics = self.group["extrinsics"][...]
         # Rows of each image, in file order: a stable sort by image id, then one slice each.
@@ -167,6 +178,17 @@ class ShardImages:
 
     def object_id(self, image_id: int) -> str:
         return self.object_ids[int(self.object_index[image_id])]
+
+    def scene_objects(self, image_id: int) -> tuple[str, ...]:
+        """The object ids of the image's scene in instance order (none for an object)."""
+        first = int(self.object_index[image_id])
+        scene = self.scene_ids[first]
+        if scene is None:
+            return ()
+        last = first
+        while last + 1 < len(self.scene_ids) and self.scene_ids[last + 1] == scene:
+            last += 1
+        return tuple(self.object_ids[first : last + 1])
 
     def rows(self, image_id: int) -> pa.Table:
         """The image's rows of grasps.parquet (none for an image without grasps)."""
@@ -185,6 +207,9 @@ class ShardImages:
             intrinsics=self.intrinsics[image_id],
             extrinsics=self.extrinsics[image_id],
             grasps=self.rows(image_id),
+            scene_id=self.scene_ids[int(self.object_index[image_id])],
+            scene_objects=self.scene_objects(image_id),
+            instance=None if self.instance is None else self.instance[image_id],
         )
 
 

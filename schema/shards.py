@@ -119,7 +119,45 @@ class ShardBuilder:
         columns = dict(grasps or {})
         columns["image_id"] = columns["image_id"] + first
         columns["object_id"] = np.full(len(columns["image_id"]), record.object_id, object)
+        columns["scene_id"] = np.full(len(columns["image_id"]), None, object)
         self._grasps.append(columns)
+
+    def add_scene(
+        self,
+        records: list[ObjectRecord],
+        depth: np.ndarray | None = None,
+        instance: np.ndarray | None = None,
+        intrinsics: np.ndarray | None = None,
+        extrinsics: np.ndarray | None = None,
+        grasps: Mapping[str, np.ndarray] | None = None,
+    ) -> None:
+        """Add one scene: its objects' records (consecutive rows, in the scene's order, each
+        with the scene's id), and unless it failed its views and every object's grasp rows.
+
+        Parameters
+        ----------
+        depth : (k, h, w) float32; intrinsics (k, 3, 3); extrinsics (k, 4, 4)
+        instance : (k, h, w) uint8, 0 for the table, else 1 + the object's index in
+            ``records``
+        grasps : grasps.parquet columns except ``scene_id``, with ``object_id``, and
+            ``image_id`` counting the scene's own views from 0
+        """
+        scenes = {record.scene_id for record in records}
+        if len(scenes) != 1 or None in scenes:
+            raise ValueError("a scene's records all carry its scene_id")
+        first_row = len(self.records)
+        self.records.extend(records)
+        if depth is None:
+            return
+        # Each view points at the scene's first row; instance value j + 1 is row first + j.
+        first = self.writer.add_images(
+            depth, intrinsics, extrinsics, np.full(len(depth), first_row, np.int32), instance
+        )
+        if grasps:  # a scene where nothing showed has views and no grasps
+            columns = dict(grasps)
+            columns["image_id"] = columns["image_id"] + first
+            columns["scene_id"] = np.full(len(columns["image_id"]), records[0].scene_id, object)
+            self._grasps.append(columns)
 
     def finish(self, seconds: float = 0.0) -> ShardSummary:
         """Write the tables, make the shard durable, and sum it up (not committed yet)."""

@@ -23,7 +23,9 @@ from gmd.schema.metrics import METRIC_NAMES, METRIC_SPECS
 # opening, objects count invalid trials and corrected widths. 2.1: grasps.noisy_trials,
 # objects.n_filled_in and n_unlabelled (the fill-in budget, sequential noisy trials).
 # 2.2: grasps.quality (the calibrated success probability; null in datasets before it).
-SCHEMA_VERSION = "2.2"
+# 2.3: scenes: grasps.scene_id, objects.scene_id, scene_pose and scene_resting, and the
+# instance masks of images.zarr (all null or absent in a job of single objects).
+SCHEMA_VERSION = "2.3"
 
 # Stages that decide a label. ``provisional`` is the force-closure-and-sim-success rule
 # used until a trained evaluator labels; ``coarse`` and ``fine`` are the evaluator's stages.
@@ -38,6 +40,14 @@ def _field(name: str, dtype: pa.DataType, unit: str, meaning: str, nullable: boo
 _GRASP_FIELDS = [
     _field("image_id", pa.int32(), "", "index of the image in this shard's images.zarr"),
     _field("object_id", pa.string(), "", "object id, a row of objects.parquet"),
+    _field(
+        "scene_id",
+        pa.string(),
+        "",
+        "the scene the object lies in (with object_id, its row of objects.parquet); null "
+        "for a single object",
+        True,
+    ),
     _field("candidate_id", pa.int64(), "", "the object's first sampled candidate of this grasp"),
     _field("u", pa.float32(), "px", "grasp centre, image column"),
     _field("v", pa.float32(), "px", "grasp centre, image row"),
@@ -100,8 +110,35 @@ GRASPS_SCHEMA = pa.schema(
 
 OBJECTS_SCHEMA = pa.schema(
     [
-        _field("object_id", pa.string(), "", "object id, unique within the dataset"),
+        _field(
+            "object_id",
+            pa.string(),
+            "",
+            "object id, unique within the dataset (within its scene in a job of scenes)",
+        ),
         _field("source", pa.string(), "", "path or URL of the mesh or URDF it came from"),
+        _field(
+            "scene_id",
+            pa.string(),
+            "",
+            "the scene this row's object lies in; null for a single object",
+            True,
+        ),
+        _field(
+            "scene_pose",
+            pa.list_(pa.float64(), 16),
+            "m",
+            "4x4 row-major, the object as prepared (pose, resting alone at the table centre) "
+            "to where it settled in the scene; null for a single object",
+            True,
+        ),
+        _field(
+            "scene_resting",
+            pa.bool_(),
+            "",
+            "whether it had come to rest when the scene's settling ended; null for a single object",
+            True,
+        ),
         _field("content_hash", pa.string(), "", "sha256 of the source mesh bytes", True),
         _field("scale", pa.float64(), "", "factor applied to the source mesh", True),
         _field("pose", pa.list_(pa.float64(), 16), "m", "4x4 source-to-world, row-major", True),
@@ -176,6 +213,9 @@ class ObjectRecord:
 
     object_id: str
     source: str
+    scene_id: str | None = None
+    scene_pose: list[float] | None = None
+    scene_resting: bool | None = None
     content_hash: str | None = None
     scale: float | None = None
     pose: list[float] | None = None

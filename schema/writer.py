@@ -188,6 +188,9 @@ class ShardWriter:
         # array's metadata and its partial chunk, and four such appends took 40 % of an
         # object's writing (5 views of 600 px).
         self._depth = None
+        # Scenes' instance masks, written as the depth is; a shard holds scenes only or
+        # single objects only, so the array has a row for every image or is absent.
+        self._instance = None
         self._small: dict[str, list[np.ndarray]] = {name: [] for name in SMALL_ARRAYS}
 
     def _create_array(self, name: str, values: np.ndarray, chunk_rows: int) -> Any:
@@ -206,6 +209,7 @@ class ShardWriter:
         intrinsics: np.ndarray,
         extrinsics: np.ndarray,
         object_index: np.ndarray,
+        instance: np.ndarray | None = None,
     ) -> int:
         """Append images; returns the shard's image id of the first.
 
@@ -214,15 +218,29 @@ class ShardWriter:
         depth : (k, h, w) float32, metres along the camera z axis, 0 where nothing was hit
         intrinsics : (k, 3, 3) float64, pixels
         extrinsics : (k, 4, 4) float64, world-to-camera, OpenCV convention
-        object_index : (k,) int32, row of objects.parquet each image shows
+        object_index : (k,) int32, row of objects.parquet each image shows (a scene's
+            first row)
+        instance : (k, h, w) uint8, a scene's instance masks: 0 for the table, j + 1 for
+            the object of row ``object_index + j``; None for single objects
         """
         first, k = self.images, len(depth)
+        if (instance is None) != (self._instance is None) and first > 0:
+            raise ValueError("a shard holds scenes (with instance masks) or single objects")
         depth = np.asarray(depth, np.float32)
         if self._depth is None:
             self._depth = self._create_array("depth", depth, 1)
         else:
             self._depth.resize((first + k, *self._depth.shape[1:]))
             self._depth[first : first + k] = depth
+        if instance is not None:
+            instance = np.asarray(instance, np.uint8)
+            if instance.shape != depth.shape:
+                raise ValueError("instance masks have the depth images' shape")
+            if self._instance is None:
+                self._instance = self._create_array("instance", instance, 1)
+            else:
+                self._instance.resize((first + k, *self._instance.shape[1:]))
+                self._instance[first : first + k] = instance
         small = {
             "intrinsics": np.asarray(intrinsics, np.float64).reshape(k, 3, 3),
             "extrinsics": np.asarray(extrinsics, np.float64).reshape(k, 4, 4),

@@ -40,6 +40,7 @@ from gmd.services.store import JobStore
 from gmd.workers.corpus import CorpusEntry
 from gmd.workers.params import JobParams
 from gmd.workers.pipeline import process_shard
+from gmd.workers.scene_draws import annotations, job_items, member_ids
 
 # Workers are recycled after about this many objects, a guard: PyBullet and GL contexts are
 # known to leak, though `gmd bench soak` measures 0.44 MB per 100 objects today. Counted in
@@ -152,13 +153,14 @@ def _shard_task(
 def task_timeout(params: JobParams) -> float:
     """Seconds a shard task may take from its submission: each of its objects' limit, twice
     (it may first wait for a CPU behind the tasks in flight), and a minute to write."""
-    return 2 * params.spec.shard_size * params.limits.object_seconds + 60.0
+    per_item = params.limits.object_seconds * (params.spec.scene_range or (1, 1))[1]
+    return 2 * params.spec.shard_size * per_item + 60.0
 
 
-def shard_plan(entries: list[CorpusEntry], shard_size: int) -> list[tuple[str, list[CorpusEntry]]]:
-    """Deterministic shard ids and members: the corpus in order, in shards of ``shard_size``
-    objects that shrink towards the end (``TAPER_WORKERS``); the same corpus and shard size
-    always give the same shards."""
+def shard_plan(entries: list, shard_size: int) -> list[tuple[str, list]]:
+    """Deterministic shard ids and members: the corpus (or a job's scenes) in order, in
+    shards of ``shard_size`` items that shrink towards the end (``TAPER_WORKERS``); the same
+    items and shard size always give the same shards."""
     if shard_size < 1:
         raise ValueError(f"shard size must be at least 1, got {shard_size}")
     plan, start = [], 0
@@ -212,14 +214,16 @@ def run_job(
     create_dataset(out, job=job, gripper=params.gripper.to_dict(), evaluator=evaluator)
     remove_stale_temps(out)
     committed = read_manifest(out)["shards"]
-    plan = shard_plan(entries, params.spec.shard_size)
-    progress = JobProgress(total_objects=len(entries))
+    # A job of scenes shards its scenes, drawn from the seed: a resumed job plans the same.
+    items = job_items(entries, params.spec)
+    plan = shard_plan(items, params.spec.shard_size)
+    progress = JobProgress(total_objects=annotations(items))
     for shard_id, _ in plan:
         if shard_id in committed:
             progress.shards_skipped += 1
             progress.add(ShardCounts.from_dict(committed[shard_id]))
     if store is not None:
-        store.plan_shards(job_id, [(sid, [e.object_id for e in members]) for sid, members in plan])
+        store.plan_shards(job_id, [(sid, member_ids(members)) for sid, members in plan])
         for shard_id, _ in plan:
             if shard_id in committed:
                 # Committed to the dataset before a crash could record it: the manifest is

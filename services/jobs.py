@@ -13,6 +13,7 @@ from gmd.evaluator.registry import Decider, evaluator_record, load_evaluator
 from gmd.services.store import JobStore
 from gmd.workers.corpus import CorpusEntry, open_corpus
 from gmd.workers.params import JobParams
+from gmd.workers.scene_draws import annotations, job_items
 
 
 def job_evaluator(params: JobParams, registry: Path | None = None) -> tuple[dict, Decider]:
@@ -50,7 +51,8 @@ def submit_job(
     entries = job_corpus(corpus, data_root, params.spec.limit)
     payload = {"job": params.to_dict()}
     dataset = str(Path(dataset).resolve())
-    return store.create_job(corpus, dataset, payload, len(entries), submitter, max_active).id
+    objects = annotations(job_items(entries, params.spec))  # a scene job: its scenes' objects
+    return store.create_job(corpus, dataset, payload, objects, submitter, max_active).id
 
 
 def job_corpus(corpus: str, data_root: Path | None, limit: int | None) -> list[CorpusEntry]:

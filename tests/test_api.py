@@ -234,3 +234,27 @@ def test_grasps_on_an_object_are_evaluated_lazily(client):
     missing = {**body, "object_id": "no/such.urdf"}
     assert client.post("/v1/evaluate/grasps", json=missing, headers=AUTH).status_code == 404
     assert client.post("/v1/evaluate/grasps", json=body).status_code == 401
+
+
+def test_a_job_of_scenes_over_rest_counts_their_objects_and_ships_masks(
+    ray_session, client, settings
+):
+    from gmd.services.coordinator import serve_jobs
+    from gmd.services.store import JobStore
+
+    body = {**QUICK_JOB, "limit": 3, "scene_objects": "2:3", "scenes": 2, "image_size": 96}
+    created = client.post("/v1/jobs", json=body, headers=AUTH)
+    assert created.status_code == 202, created.text
+    total = created.json()["objects_total"]
+    assert 4 <= total <= 6  # two scenes of two or three of the three objects
+    serve_jobs(JobStore(settings.database_url), "test", once=True)
+    job = client.get(f"/v1/jobs/{created.json()['id']}").json()
+    assert job["state"] == "succeeded" and job["objects_done"] == total, job
+    dataset = open_dataset(JobStore(settings.database_url).job(job["id"]).dataset)
+    images = list(dataset.iter_images())
+    assert len(images) == 2 and {i.scene_id for i in images} == {"scene-000000", "scene-000001"}
+    assert all(i.instance is not None and i.instance.max() >= 1 for i in images)
+    # A job whose scenes could hold more objects than the budget is refused before it runs.
+    huge = {**body, "limit": None, "scenes": 1_000_000}
+    response = client.post("/v1/jobs", json=huge, headers=AUTH)
+    assert response.status_code == 400 and "scenes may hold" in response.json()["detail"]

@@ -53,8 +53,14 @@ def test_trial_lifts_a_box_grasped_across_its_middle_and_not_air(box_world):
     short_axis = 0.0 if prepared.mesh.extents[0] < prepared.mesh.extents[1] else np.pi / 2
     centers, phis = _grasps(prepared, [(0, 0), (0.15, 0.0)], [short_axis, short_axis])
     results = world.run_trials(centers, phis)
-    assert set(results) == {*TRIAL_METRICS, "center_shift_aux", "trial_invalid"}
+    assert set(results) == {
+        *TRIAL_METRICS,
+        "center_shift_aux",
+        "neighbour_disturbed_aux",
+        "trial_invalid",
+    }
     assert results["trial_invalid"].tolist() == [0.0, 0.0]
+    assert results["neighbour_disturbed_aux"].tolist() == [0.0, 0.0]  # no neighbours
     assert results["sim_success"].tolist() == [1.0, 0.0]
     assert results["lift_ratio"][0] > 0.9
     # PyBullet keeps a collision margin of about a millimetre on each side.

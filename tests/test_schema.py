@@ -38,6 +38,8 @@ def _tables(n_images=2, n_grasps=3, rng=None):
             values = pa.array(np.repeat(np.arange(n_images), n_grasps), field.type)
         elif field.name == "object_id":
             values = pa.array(["obj-a"] * n)
+        elif field.name == "scene_id":
+            values = pa.nulls(n, field.type)
         elif field.name == "stage":
             values = pa.array(["provisional"] * n).dictionary_encode().cast(field.type)
         elif field.name == "label":
@@ -192,3 +194,82 @@ def test_projection_of_a_grasp_seen_from_straight_above():
     corners = grasp_corners(out["u"], out["v"], out["angle"], out["width_px"], out["jaw_px"])
     sides = np.linalg.norm(np.diff(corners[0], axis=0, append=corners[0][:1]), axis=1)
     assert sides == pytest.approx([80, 20, 80, 20])
+
+
+def _scene_grasp_columns(object_ids: list[str], views: int) -> dict[str, np.ndarray]:
+    """In-memory grasp columns (as the pipeline makes them): one grasp per object per view."""
+    n = len(object_ids) * views
+    columns = {}
+    for field in GRASPS_SCHEMA:
+        if field.name == "scene_id":
+            continue
+        if field.name == "image_id":
+            columns[field.name] = np.repeat(np.arange(views), len(object_ids))
+        elif field.name == "object_id":
+            columns[field.name] = np.array(object_ids * views, object)
+        elif field.name == "stage":
+            columns[field.name] = np.array(["provisional"] * n)
+        else:
+            columns[field.name] = np.ones(n)
+    return columns
+
+
+def test_a_scene_shard_round_trips_with_its_masks_and_objects(tmp_path):
+    from gmd.schema.shards import ShardBuilder
+    from gmd.schema.tables import ObjectRecord
+
+    create_dataset(tmp_path, job={}, gripper={}, evaluator={})
+    shard = ShardBuilder("shard-00000", str(tmp_path), 8, 8)
+    scenes = {"scene-000000": ["a", "b", "c"], "scene-000001": ["b", "d"]}
+    masks = {}
+    for scene, ids in scenes.items():
+        pose = np.eye(4).ravel().tolist()
+        records = [ObjectRecord(i, f"{i}.obj", scene, pose, True) for i in ids]
+        mask = np.zeros((2, 8, 8), np.uint8)
+        for j in range(len(ids)):
+            mask[:, j, :] = j + 1  # row j shows object j
+        masks[scene] = mask
+        depth = np.full((2, 8, 8), 0.5, np.float32)
+        cameras = np.repeat(np.eye(3)[None], 2, 0), np.repeat(np.eye(4)[None], 2, 0)
+        shard.add_scene(records, depth, mask, *cameras, _scene_grasp_columns(ids, 2))
+    summary = shard.finish()
+    assert commit_shard(tmp_path, "shard-00000", summary.temp_dir, summary.counts.to_dict())
+    ds = open_dataset(str(tmp_path))
+    records = list(ds.iter_images())
+    assert [r.scene_id for r in records] == ["scene-000000"] * 2 + ["scene-000001"] * 2
+    assert records[0].scene_objects == ("a", "b", "c") and records[3].scene_objects == ("b", "d")
+    np.testing.assert_array_equal(records[2].instance, masks["scene-000001"][0])
+    # Every object's grasps are in each of its scene's views, named by object and scene.
+    assert records[2].grasps.column("object_id").to_pylist() == ["b", "d"]
+    assert set(records[2].grasps.column("scene_id").to_pylist()) == {"scene-000001"}
+    objects = ds.objects()
+    assert objects.column("scene_id").to_pylist() == ["scene-000000"] * 3 + ["scene-000001"] * 2
+    assert objects.column("scene_resting").to_pylist() == [True] * 5
+    # A shard holds scenes or single objects, never both.
+    mixed = ShardBuilder("shard-00001", str(tmp_path), 8, 8)
+    mixed.add_scene(
+        [ObjectRecord("a", "a.obj", "scene-000002")],
+        np.zeros((1, 8, 8), np.float32),
+        np.zeros((1, 8, 8), np.uint8),
+        np.eye(3)[None],
+        np.eye(4)[None],
+        _scene_grasp_columns(["a"], 1),
+    )
+    with pytest.raises(ValueError, match="scenes .* or single objects"):
+        mixed.writer.add_images(
+            np.zeros((1, 8, 8), np.float32), np.eye(3)[None], np.eye(4)[None], np.zeros(1)
+        )
+
+
+def test_a_dataset_of_the_last_minor_version_reads_with_null_scenes(tmp_path):
+    """2.2 files lack the scene columns: they read as single objects."""
+    create_dataset(tmp_path, job={}, gripper={}, evaluator={})
+    temp, counts, *_ = _write(tmp_path, "shard-00000")
+    for name in ("grasps.parquet", "objects.parquet"):
+        table = pq.read_table(temp / name)
+        older = table.drop_columns([c for c in table.column_names if "scene" in c])
+        pq.write_table(older, temp / name)
+    assert commit_shard(tmp_path, "shard-00000", temp, counts)
+    record = next(open_dataset(str(tmp_path)).iter_images())
+    assert record.scene_id is None and record.scene_objects == () and record.instance is None
+    assert record.grasps.column("scene_id").null_count == record.grasps.num_rows

@@ -31,6 +31,10 @@ def _no_nul(value: str) -> str:
     return value
 
 
+# Objects a scene may hold: the instance masks count 254, and a shard's trials with every
+# neighbour loaded grow with the square of the count.
+MAX_SCENE_OBJECTS = 20
+
 # An evaluator as a job names it: "default", "provisional", an installed name, or (only on a
 # person's own machine) a directory; the API narrows it to names (``gmd.evaluator.registry``).
 EvaluatorRef = Annotated[str, Field(min_length=1, max_length=4096), AfterValidator(_no_nul)]
@@ -115,6 +119,21 @@ class JobSpec(BaseModel):
         description="negatives kept per object at least, where it has fewer positives (fine "
         "rejections first), so that an image without a positive still teaches",
     )
+    scene_objects: str | None = Field(
+        default=None,
+        pattern=r"^[0-9]{1,2}:[0-9]{1,2}$",
+        description="make cluttered scenes instead of single objects: MIN to MAX objects "
+        "of the corpus each, drawn with the seed, dropped together onto the table and "
+        "settled; every grasp is labelled among its neighbours",
+        json_schema_extra={"metavar": "MIN:MAX"},
+    )
+    scenes: int | None = Field(
+        default=None,
+        ge=1,
+        le=1_000_000,
+        description="how many scenes a job with --scene-objects makes; by default as many "
+        "as hold each object of the corpus once on average",
+    )
     exhaustive: bool = Field(
         default=False,
         description="compute all 36 metrics for every candidate and keep every candidate",
@@ -141,6 +160,26 @@ class JobSpec(BaseModel):
         if self.metrics is not None and not resolve_groups(self.metrics):
             raise ValueError("metrics names no group")
         return self
+
+    @model_validator(mode="after")
+    def _scenes_of_a_size(self) -> JobSpec:
+        if self.scene_objects is not None:
+            low, high = self.scene_range
+            if not 1 <= low <= high <= MAX_SCENE_OBJECTS:
+                raise ValueError(
+                    f"scene_objects is MIN:MAX with 1 <= MIN <= MAX <= {MAX_SCENE_OBJECTS}"
+                )
+        elif self.scenes is not None:
+            raise ValueError("scenes counts the scenes of a job with scene_objects")
+        return self
+
+    @property
+    def scene_range(self) -> tuple[int, int] | None:
+        """(MIN, MAX) objects a scene holds, or None for a job of single objects."""
+        if self.scene_objects is None:
+            return None
+        low, high = self.scene_objects.split(":")
+        return int(low), int(high)
 
     @property
     def groups(self) -> tuple[str, ...]:

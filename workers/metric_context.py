@@ -43,6 +43,10 @@ class ObjectContext:
     candidates : Candidates, the object's (centred, merged) grasps
     center_of_mass : (3,) float64, metres; mass : float, kg
     collision_path, body_pose : the physics body (see ``PreparedObject``)
+    neighbours : in a scene, the other objects' physics bodies, ``(collision_path, mass,
+        body_pose)`` each: the trials run among them (``PhysicsWorld.load_object``)
+    obstacles : in a scene, one mesh of the object and its neighbours, what the fingers
+        and the palm must clear on the way down (the collision group); else ``mesh``
     trials : TrialCounts, every trial run for this object so far (``run_trials``)
     """
 
@@ -57,10 +61,14 @@ class ObjectContext:
     trial_params: TrialParams = field(default_factory=TrialParams)
     seed: int = 0
     object_id: str = ""
+    neighbours: tuple[tuple[str, float, np.ndarray], ...] = ()
+    obstacles: object = None
 
     def __post_init__(self) -> None:
         self.radius = object_radius(self.mesh, self.center_of_mass)
         self.trials = TrialCounts()
+        if self.obstacles is None:
+            self.obstacles = self.mesh
 
     def rng(self, purpose: str) -> np.random.Generator:
         """A generator fixed by the job seed, the object and the purpose, so a group's
@@ -72,8 +80,9 @@ class ObjectContext:
         """This process's physics world with this object loaded (reloaded only when another
         object was loaded in between)."""
         world = world_for(self.gripper)
-        if not world.holds(self.collision_path, self.mass, self.body_pose):
-            world.load_object(self.collision_path, self.mass, self.body_pose)
+        body = (self.collision_path, self.mass, self.body_pose, self.neighbours)
+        if not world.holds(*body):
+            world.load_object(*body)
         return world
 
     def run_trials(self, centers: np.ndarray, phis: np.ndarray, **options) -> dict[str, np.ndarray]:

@@ -273,7 +273,7 @@ def _pads(ctx: ObjectContext, store: MetricStore, idx: np.ndarray) -> dict[str, 
 
 
 def _collision(ctx: ObjectContext, store: MetricStore, idx: np.ndarray) -> dict[str, np.ndarray]:
-    return collision_metrics(ctx.mesh, ctx.subset(idx), ctx.gripper)
+    return collision_metrics(ctx.obstacles, ctx.subset(idx), ctx.gripper)
 
 
 def _shape(ctx: ObjectContext, store: MetricStore, idx: np.ndarray) -> dict[str, np.ndarray]:
@@ -420,6 +420,7 @@ def documented_parameters() -> dict[str, object]:
         "approach_step_mm": f"{trial.approach_step * 1000:g}",
         "close_steps": trial.close_steps,
         "lift_cm": f"{trial.lift_height * 100:g}",
+        "neighbour_tolerance_cm": f"{trial.neighbour_tolerance * 100:g}",
         "lift_steps": trial.lift_steps,
         "hold_steps": trial.hold_steps,
         "success_pct": f"{trial.success_lift_fraction * 100:g}",

@@ -8,7 +8,6 @@ to the candidates: sample, contacts, centre, and a metric store ready for any gr
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,13 +22,10 @@ from gmd.workers.params import JobParams
 from gmd.workers.preparation import PreparedObject, prepare_object
 from gmd.workers.sampling import Candidates, sample_candidates
 from gmd.workers.sandbox import SandboxLimits, run_sandboxed
+
+# Re-exported: a job's seeded draws, defined with the scenes' (a light module).
+from gmd.workers.scene_draws import object_rng  # noqa: F401
 from gmd.workers.time_limits import StageTimes
-
-
-def object_rng(seed: int, object_id: str) -> np.random.Generator:
-    """A generator that depends only on the job seed and the object, not on sharding."""
-    digest = hashlib.sha256(object_id.encode()).digest()
-    return np.random.default_rng([seed, int.from_bytes(digest[:8], "little")])
 
 
 @dataclass(frozen=True)
@@ -108,22 +104,39 @@ def object_metrics(
     ``times`` (when given) gets each step's wall seconds.
     """
     times = times or StageTimes()
-    gripper = params.gripper
     with times.stage("prepare"):
         ready = prepare_entry(entry, params, cache_dir, sandboxed)
-    mesh = ready.prepared.mesh
+    return metrics_of(entry, ready, params, times)
+
+
+def metrics_of(
+    entry: CorpusEntry,
+    ready: PreparedEntry,
+    params: JobParams,
+    times: StageTimes,
+    neighbours: tuple[tuple[str, float, np.ndarray], ...] = (),
+    obstacles=None,
+) -> ObjectMetrics:
+    """Sample, compute contacts and centre for an object already prepared: alone, or
+    posed in a scene among ``neighbours`` and ``obstacles`` (``ObjectContext``)."""
+    gripper, mesh = params.gripper, ready.prepared.mesh
     with times.stage("sample"):
         sampled = sample_candidates(mesh.bounds, gripper, params.sampling)
     with times.stage("contacts"):
         contacts = compute_contacts(mesh, sampled, gripper)
     with times.stage("centre"):
         candidates, contacts, sampled_id = centre_on_contacts(mesh, sampled, contacts, gripper)
-    context = object_context(entry, params, ready.prepared, candidates)
+    context = object_context(entry, params, ready.prepared, candidates, neighbours, obstacles)
     return ObjectMetrics(ready, sampled, candidates, sampled_id, MetricStore(context, contacts))
 
 
 def object_context(
-    entry: CorpusEntry, params: JobParams, prepared: PreparedObject, candidates: Candidates
+    entry: CorpusEntry,
+    params: JobParams,
+    prepared: PreparedObject,
+    candidates: Candidates,
+    neighbours: tuple[tuple[str, float, np.ndarray], ...] = (),
+    obstacles=None,
 ) -> ObjectContext:
     """What the metric groups know of one prepared object and its grasps."""
     return ObjectContext(
@@ -138,6 +151,8 @@ def object_context(
         trial_params=params.trial,
         seed=params.spec.seed,
         object_id=entry.object_id,
+        neighbours=neighbours,
+        obstacles=obstacles,
     )
 
 

@@ -36,6 +36,7 @@ from gmd.workers.params import JobParams
 from gmd.workers.physics import discard_worlds
 from gmd.workers.rendering import renderer_for, sample_cameras
 from gmd.workers.sampling import Candidates
+from gmd.workers.scene_draws import SceneDraw
 from gmd.workers.time_limits import ObjectTimeout, StageTimes, time_limit
 from gmd.workers.trials import TrialCounts
 
@@ -189,11 +190,11 @@ def _annotate(
     trials = store.context.trials
     computed = Counter(store.computed)
     computed["contacts"] = len(found.sampled)  # before centring, outside the store
-    record = _object_record(entry, found, keep, decided, trials)
+    record = object_record(entry, found, keep, decided, trials)
     return ObjectResult(record, images, grasps, trials, times, computed)
 
 
-def _object_record(
+def object_record(
     entry: CorpusEntry,
     found: ObjectMetrics,
     keep: np.ndarray,
@@ -292,23 +293,45 @@ def project_kept(
 
 def process_shard(
     shard_id: str,
-    entries: list[CorpusEntry],
+    entries: list,
     params: JobParams,
     dataset_root: str,
     cache_dir: str | None = None,
     decider: Decider | None = None,
 ) -> ShardSummary:
-    """Annotate K objects and write them as one uncommitted shard, object by object (no more
-    than one object's images are held in memory).
+    """Annotate K objects (or K scenes, ``SceneDraw`` entries) and write them as one
+    uncommitted shard, one by one (no more than one object's or scene's images are held in
+    memory).
 
     ``decider`` is the job's evaluator as its driver loaded and verified it (Ray hands it
     over); without it the evaluator the spec names is loaded here.
     """
+    # The scenes' module builds on this one's stages: imported here, not at the top.
+    from gmd.workers.scene_pipeline import process_scene
+
     started = time.perf_counter()
     cache = Path(cache_dir) if cache_dir else None
     shard = _shard_builder(shard_id, params, dataset_root)
     for entry in entries:
-        _add(shard, process_object(entry, params, cache, decider))
+        if isinstance(entry, SceneDraw):
+            decider = decider or cached_evaluator(
+                params.spec.evaluator, None, params.gripper.friction
+            )
+            result = process_scene(entry, params, cache, decider)
+            images = result.images
+            if images is None:
+                shard.add_scene(result.records)
+            else:
+                shard.add_scene(
+                    result.records,
+                    images.depth,
+                    images.instance,
+                    images.intrinsics,
+                    images.extrinsics,
+                    result.grasps,
+                )
+        else:
+            _add(shard, process_object(entry, params, cache, decider))
     return shard.finish(time.perf_counter() - started)
 
 

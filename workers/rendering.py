@@ -125,13 +125,39 @@ class DepthRenderer:
         -------
         depth : (n, height, width) float32, metres along the camera z axis, 0 for no hit
         """
+        return self.render_scene([mesh], intrinsics, extrinsics, table_size, masks=False)[0]
+
+    def render_scene(
+        self,
+        meshes: list,
+        intrinsics: np.ndarray,
+        extrinsics: np.ndarray,
+        table_size: float = 1.0,
+        masks: bool = True,
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Depth images of several meshes on the table, and which mesh each pixel shows.
+
+        Returns
+        -------
+        depth : (n, height, width) float32, metres along the camera z axis, 0 for no hit
+        instance : (n, height, width) uint8, 1 + the index in ``meshes`` of the mesh a pixel
+            shows, 0 for the table or nothing; None unless ``masks``
+        """
+        if len(meshes) > 254:
+            raise ValueError("an instance mask holds at most 254 objects")
         pyrender = self.pyrender
         scene = pyrender.Scene()
-        scene.add(pyrender.Mesh.from_trimesh(mesh, smooth=False))
+        # Segmentation colours: the red channel carries 1 + the mesh's index.
+        nodes = {
+            scene.add(pyrender.Mesh.from_trimesh(mesh, smooth=False)): (index + 1, 0, 0)
+            for index, mesh in enumerate(meshes)
+        }
         table = trimesh.creation.box((table_size, table_size, 0.02))
         table.apply_translation([0, 0, -0.01])
         scene.add(pyrender.Mesh.from_trimesh(table, smooth=False))
-        depth = np.empty((len(extrinsics), self.height, self.width), np.float32)
+        shape = (len(extrinsics), self.height, self.width)
+        depth = np.empty(shape, np.float32)
+        instance = np.empty(shape, np.uint8) if masks else None
         # OpenCV camera axes (x right, y down, z forward) to OpenGL's (x right, y up, z back).
         flip = np.diag([1.0, -1.0, -1.0, 1.0])
         node = None
@@ -147,7 +173,14 @@ class DepthRenderer:
                 scene.remove_node(node)
             node = scene.add(camera, pose=pose)
             depth[i] = self.renderer.render(scene, flags=pyrender.RenderFlags.DEPTH_ONLY)
-        return depth
+            if masks:
+                # The table is left out of the map, so it is not drawn: where it is in
+                # front (never, from above), an object's colour would show through.
+                colour, _ = self.renderer.render(
+                    scene, flags=pyrender.RenderFlags.SEG, seg_node_map=nodes
+                )
+                instance[i] = colour[..., 0]
+        return depth, instance
 
     def close(self) -> None:
         self.renderer.delete()

@@ -32,6 +32,9 @@ class TrialParams:
     twist_angle: float = 0.5236  # rad (30 degrees), one way and back
     twist_steps: int = 24  # each way
     held_slip: float = 0.01  # m the object may move in the hand and still count as held
+    # In a scene: a neighbour that moved this far between the approach and the end of the
+    # hold was dragged or lifted with the object, and the trial is a failure.
+    neighbour_tolerance: float = 0.02  # m
     # States no rigid grasp produces: beyond them a trial is invalid, never a success.
     joint_tolerance: float = 0.002  # m a finger may stand beyond its joint's range
     max_object_speed: float = 3.0  # m/s; the hand's fastest shake moves at 1.3 m/s
@@ -80,6 +83,11 @@ class TrialCounts:
         self.trials += len(codes)
         for code in codes[codes > 0]:
             self.invalid[INVALID_REASONS[code - 1]] += 1
+
+    def merge(self, other: TrialCounts) -> None:
+        """Add another object's counts (a scene's objects, summed)."""
+        self.trials += other.trials
+        self.invalid.update(other.invalid)
 
     @property
     def n_invalid(self) -> int:

@@ -20,6 +20,7 @@ from gmd.services.store import FINISHED, JobStore, QueueFull
 from gmd.workers.corpus import CorpusError, locate_corpus, open_corpus
 from gmd.workers.job import JobSpec
 from gmd.workers.params import JobParams
+from gmd.workers.scene_draws import scene_count
 
 EVENT_POLL_SECONDS = 0.5
 
@@ -84,6 +85,13 @@ def _create_job(body: JobCreate, store: JobStore, settings: Settings, client: st
                 f"the corpus has {len(entries)} objects; a job may take at most "
                 f"{budget.max_objects} (set limit)"
             )
+        if params.spec.scene_range:  # each scene's objects count, before any is drawn
+            most = scene_count(wanted, params.spec) * params.spec.scene_range[1]
+            if most > budget.max_objects:
+                raise ValueError(
+                    f"the job's scenes may hold up to {most} objects; a job may take at most "
+                    f"{budget.max_objects} (set scenes or scene_objects)"
+                )
         dataset = root / "datasets" / uuid.uuid4().hex
         # The corpus is stored by its name under the data root, as the client gave it.
         job_id = submit_job(

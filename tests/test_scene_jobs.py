@@ -1,0 +1,158 @@
+"""Scenes through the pipeline: a shard of scenes written and read back, a scene whose
+object fails failing alone, and every kept positive clear of its neighbours on the way
+down, checked on the geometry (the issue's first goal)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from gmd.schema import open_dataset
+from gmd.schema.writer import commit_shard, create_dataset
+from gmd.workers.corpus import CorpusEntry
+from gmd.workers.objects import prepare_entry
+from gmd.workers.params import JobParams
+from gmd.workers.pipeline import process_shard
+from gmd.workers.scene_draws import SceneDraw, scene_draws
+
+
+def _corpus(folder) -> list[CorpusEntry]:
+    """Boxes and cylinders of 2.5 to 6 cm."""
+    rng = np.random.default_rng(0)
+    entries = []
+    for i in range(6):
+        a, b, c = rng.uniform(0.025, 0.06, 3)
+        if i % 2 == 0:
+            mesh = trimesh.creation.box(extents=(a, b, c))
+        else:
+            mesh = trimesh.creation.cylinder(radius=a / 2, height=b)
+        path = folder / f"object_{i}.stl"
+        mesh.export(path)
+        entries.append(CorpusEntry(path.name, str(path)))
+    return entries
+
+
+@pytest.fixture(scope="module")
+def scene_dataset(tmp_path_factory):
+    """Three scenes of 3-4 objects and a fourth with a broken mesh, in one committed shard."""
+    folder = tmp_path_factory.mktemp("scene-job")
+    entries = _corpus(folder)
+    broken = folder / "broken.stl"
+    broken.write_text("solid nothing\nendsolid nothing\n")
+    params = JobParams.of(
+        scene_objects="3:4",
+        scenes=3,
+        grid_step=0.01,
+        angles=8,
+        views=2,
+        image_size=160,
+        target_size=0,
+        evaluator="provisional",
+    )
+    draws = scene_draws(entries, params.spec)
+    draws.append(SceneDraw(3, (entries[0], CorpusEntry("broken.stl", str(broken)))))
+    root = folder / "dataset"
+    create_dataset(root, job={}, gripper=params.gripper.to_dict(), evaluator={})
+    cache = folder / "cache"
+    summary = process_shard("shard-00000", draws, params, str(root), str(cache))
+    assert commit_shard(root, "shard-00000", summary.temp_dir, summary.counts.to_dict())
+    prepared = {e.object_id: prepare_entry(e, params, cache, sandboxed=False) for e in entries}
+    return open_dataset(str(root)), params, draws, prepared
+
+
+def test_a_shard_of_scenes_holds_their_views_masks_and_every_objects_grasps(scene_dataset):
+    ds, params, draws, _ = scene_dataset
+    objects = ds.objects()
+    scene_ids = objects.column("scene_id").to_pylist()
+    assert scene_ids == [d.object_id for d in draws for _ in d.entries]
+    images = list(ds.iter_images())
+    assert len(images) == 3 * params.camera.n_views  # the failed scene has none
+    for image in images:
+        draw = next(d for d in draws if d.object_id == image.scene_id)
+        assert image.scene_objects == tuple(e.object_id for e in draw.entries)
+        assert image.instance.shape == image.depth.shape
+        assert image.instance.max() <= len(draw.entries)
+        shown = {image.scene_objects[j - 1] for j in np.unique(image.instance) if j}
+        # Grasps are kept for objects that show, and sit on the object or the table.
+        named = set(image.grasps.column("object_id").to_pylist())
+        assert named <= shown
+        assert set(image.grasps.column("scene_id").to_pylist()) <= {image.scene_id}
+        u = np.rint(image.grasps.column("u").to_numpy()).astype(int)
+        v = np.rint(image.grasps.column("v").to_numpy()).astype(int)
+        at = image.instance[v, u]
+        own = np.array(
+            [image.scene_objects.index(o) + 1 for o in image.grasps.column("object_id").to_pylist()]
+        )
+        assert np.all((at == own) | (at == 0))
+    grasps = ds.grasps()
+    assert grasps.num_rows > 0 and sum(grasps.column("label").to_pylist()) > 0
+
+
+def test_a_scene_whose_object_fails_fails_alone_with_the_reason(scene_dataset):
+    ds, *_ = scene_dataset
+    rows = [r for r in ds.objects().to_pylist() if r["scene_id"] == "scene-000003"]
+    assert [r["status"] for r in rows] == ["failed", "failed"]
+    assert rows[1]["object_id"] == "broken.stl" and rows[1]["error"]
+    assert rows[0]["error"].startswith("its scene failed: broken.stl: ")
+    others = [r for r in ds.objects().to_pylist() if r["scene_id"] != "scene-000003"]
+    assert {r["status"] for r in others} == {"ok"}
+
+
+def _inside_approach(points: np.ndarray, grasp: dict, gripper) -> np.ndarray:
+    """Which ``points`` (world) lie in what the open hand sweeps coming straight down onto
+    ``grasp``: a column above each finger (from its tip up) and above the palm."""
+    c, s = np.cos(grasp["phi"]), np.sin(grasp["phi"])
+    local = points - [grasp["x"], grasp["y"], grasp["z"]]
+    x = local[:, 0] * c + local[:, 1] * s
+    y = -local[:, 0] * s + local[:, 1] * c
+    z = local[:, 2]
+    half, t, w = gripper.max_opening / 2, gripper.finger_thickness, gripper.finger_width
+    fingers = (np.abs(np.abs(x) - (half + t / 2)) <= t / 2) & (np.abs(y) <= w / 2)
+    fingers &= z >= -gripper.tip_depth
+    length, across, _ = gripper.palm_size
+    palm = (np.abs(x) <= length / 2) & (np.abs(y) <= across / 2) & (z >= gripper.reach)
+    return fingers | palm
+
+
+def test_no_kept_positive_touches_a_neighbour_on_the_way_down(scene_dataset):
+    """Independent of PyBullet and of the clearance metric: each scene rebuilt from its
+    record (the prepared meshes moved by ``scene_pose``), each neighbour's surface sampled
+    densely, and no sample inside the hand's approach of any positive."""
+    ds, params, _, prepared = scene_dataset
+    objects = [r for r in ds.objects().to_pylist() if r["status"] == "ok"]
+    grasps = ds.grasps().to_pylist()
+    positives = [g for g in grasps if g["label"] == 1]
+    assert positives
+    checked, blocked_negatives = 0, 0
+    for scene in {r["scene_id"] for r in objects}:
+        rows = [r for r in objects if r["scene_id"] == scene]
+        surfaces = {}
+        for row in rows:
+            mesh = prepared[row["object_id"]].prepared.mesh.copy()
+            mesh.apply_transform(np.reshape(row["scene_pose"], (4, 4)))
+            samples, _ = trimesh.sample.sample_surface(mesh, 20000, seed=0)
+            surfaces[row["object_id"]] = np.vstack([samples, mesh.vertices])
+        distinct = {
+            (g["object_id"], g["x"], g["y"], g["z"], g["phi"])
+            for g in positives
+            if g["scene_id"] == scene
+        }
+        for object_id, x, y, z, phi in distinct:
+            grasp = {"x": x, "y": y, "z": z, "phi": phi}
+            for other, points in surfaces.items():
+                if other != object_id:
+                    touched = _inside_approach(points, grasp, params.gripper)
+                    assert not touched.any(), (scene, object_id, other, grasp)
+            checked += 1
+        # The check can fail: the trials' negatives whose approach collided include grasps
+        # with a neighbour in the way.
+        for g in grasps:
+            if g["scene_id"] == scene and g["label"] == 0 and g["approach_collision"] == 1:
+                grasp = {k: g[k] for k in ("x", "y", "z", "phi")}
+                others = [p for o, p in surfaces.items() if o != g["object_id"]]
+                blocked_negatives += any(
+                    _inside_approach(points, grasp, params.gripper).any() for points in others
+                )
+    assert checked > 10
+    assert blocked_negatives > 0

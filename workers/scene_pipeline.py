@@ -1,0 +1,208 @@
+"""A cluttered scene through the pipeline.
+
+The scene's objects are prepared as single objects are (sandboxed, cached), dropped and
+settled together (``gmd.workers.scenes``), and rendered with instance masks. Each object
+that shows in a view then goes through the single-object stages, posed where it lies:
+candidates sampled on it, contacts on its own surface, the collision group's clearance
+over it and its neighbours, and trials with every neighbour in the world (a touched,
+dragged or lifted neighbour fails the trial). Its kept grasps are projected into the
+scene's views. An object that cannot be prepared fails its scene, with its reason.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from gmd.evaluator.registry import Decider
+from gmd.schema.files import redact_paths
+from gmd.schema.tables import ObjectRecord
+from gmd.workers.balance import balance
+from gmd.workers.corpus import CorpusEntry
+from gmd.workers.meshes import MeshRejected
+from gmd.workers.objects import PreparedEntry, metrics_of, object_rng, prepare_entry
+from gmd.workers.params import JobParams
+from gmd.workers.physics import discard_worlds
+from gmd.workers.pipeline import label_grasps, object_record, project_kept
+from gmd.workers.preparation import PreparedObject
+from gmd.workers.scene_draws import SceneDraw
+from gmd.workers.scenes import Scene, SceneImages, render_scene, settle_scene
+from gmd.workers.time_limits import ObjectTimeout, StageTimes, time_limit
+from gmd.workers.trials import TrialCounts
+
+# An object shows in a view when it covers at least this many pixels of it.
+MIN_VISIBLE_PIXELS = 20
+
+
+@dataclass(frozen=True)
+class SceneResult:
+    """Everything the pipeline made of one scene.
+
+    Attributes
+    ----------
+    scene : Scene, as recorded; None when it failed before settling
+    records : one ObjectRecord per object of the draw, in its order, with the scene's id
+    images : SceneImages, None when it failed
+    grasps : grasps.parquet columns of every object's kept grasps in the scene's views
+        (``image_id`` counts the views from 0), None when it failed
+    """
+
+    draw: SceneDraw
+    records: list[ObjectRecord]
+    scene: Scene | None = None
+    images: SceneImages | None = None
+    grasps: dict[str, np.ndarray] | None = None
+    trials: TrialCounts = field(default_factory=TrialCounts)
+    times: StageTimes = field(default_factory=StageTimes)
+    group_candidates: Counter[str] = field(default_factory=Counter)
+
+
+def process_scene(
+    draw: SceneDraw, params: JobParams, cache_dir: Path | None, decider: Decider
+) -> SceneResult:
+    """Make and label one scene; a failure fails the scene, with its reason, never the shard.
+    The scene may take its objects' time limits together."""
+    started, cpu_started = time.perf_counter(), time.process_time()
+    try:
+        with time_limit(params.limits.object_seconds * len(draw.entries)):
+            result = _annotate_scene(draw, params, cache_dir, decider)
+    except ObjectTimeout as error:
+        discard_worlds()
+        result = _failed(draw, str(error))
+    except _ObjectFailed as failure:
+        result = _failed(draw, failure.reason, failure.entry)
+    seconds = (time.perf_counter() - started) / max(len(result.records), 1)
+    cpu = (time.process_time() - cpu_started) / max(len(result.records), 1)
+    # A scene's time is shared among its objects: each record carries its share.
+    records = [
+        dataclasses.replace(r, error=redact_paths(r.error), seconds=seconds, cpu_seconds=cpu)
+        for r in result.records
+    ]
+    return dataclasses.replace(result, records=records)
+
+
+class _ObjectFailed(Exception):
+    def __init__(self, entry: CorpusEntry, reason: str):
+        super().__init__(reason)
+        self.entry, self.reason = entry, reason
+
+
+def _failed(draw: SceneDraw, reason: str, culprit: CorpusEntry | None = None) -> SceneResult:
+    sid = draw.object_id
+    records = []
+    for entry in draw.entries:
+        why = (
+            reason
+            if culprit is None or entry == culprit
+            else (f"its scene failed: {culprit.object_id}: {reason}")
+        )
+        records.append(
+            ObjectRecord(entry.object_id, entry.recorded_source, sid, status="failed", error=why)
+        )
+    return SceneResult(draw, records)
+
+
+def _prepare_all(
+    draw: SceneDraw, params: JobParams, cache_dir: Path | None, times: StageTimes
+) -> list[PreparedEntry]:
+    ready = []
+    with times.stage("prepare"):
+        for entry in draw.entries:
+            try:
+                ready.append(prepare_entry(entry, params, cache_dir))
+            except MeshRejected as error:
+                raise _ObjectFailed(entry, str(error)) from None
+    return ready
+
+
+def posed(prepared: PreparedObject, transform: np.ndarray) -> PreparedObject:
+    """``prepared`` moved by ``transform`` (where it lies in a scene)."""
+    return dataclasses.replace(
+        prepared,
+        mesh=prepared.mesh.copy().apply_transform(transform),
+        pose=transform @ prepared.pose,
+        com=(transform @ np.append(prepared.com, 1.0))[:3],
+        body_pose=transform @ prepared.body_pose,
+    )
+
+
+def _annotate_scene(
+    draw: SceneDraw, params: JobParams, cache_dir: Path | None, decider: Decider
+) -> SceneResult:
+    times = StageTimes()
+    ready = _prepare_all(draw, params, cache_dir, times)
+    sid, seed = draw.object_id, params.spec.seed
+    with times.stage("settle"):
+        scene = settle_scene(
+            draw.index, seed, list(draw.entries), [r.prepared for r in ready], params.gripper
+        )
+    lying = [posed(r.prepared, t) for r, t in zip(ready, scene.transforms, strict=True)]
+    with times.stage("render"):
+        images = render_scene(
+            [p.mesh for p in lying], object_rng(seed, f"{sid}\0views"), params.camera
+        )
+    shows = images.visible(MIN_VISIBLE_PIXELS).any(axis=0)
+    obstacles = trimesh.util.concatenate([p.mesh for p in lying])
+    bodies = [(p.collision_path, p.mass, p.body_pose) for p in lying]
+    records, parts = [], []
+    trials, computed = TrialCounts(), Counter()
+    for k, entry in enumerate(draw.entries):
+        scene_fields = {
+            "scene_id": sid,
+            "scene_pose": scene.transforms[k].ravel().tolist(),
+            "scene_resting": bool(scene.resting[k]),
+        }
+        if k >= len(shows) or not shows[k]:  # hidden under others or out of every view
+            records.append(ObjectRecord(entry.object_id, entry.recorded_source, **scene_fields))
+            continue
+        # Its own random draws (perturbations, fill-in) in this scene, apart from another's.
+        own = dataclasses.replace(entry, object_id=f"{sid}/{entry.object_id}")
+        neighbours = tuple(b for j, b in enumerate(bodies) if j != k)
+        placed = PreparedEntry(ready[k].content_hash, lying[k])
+        found = metrics_of(own, placed, params, times, neighbours, obstacles)
+        with times.stage("labelling"):
+            decided = label_grasps(found.store, params, decider)
+        times.groups.update(found.store.seconds)
+        with times.stage("balance"):
+            rng = object_rng(seed, f"{sid}\0{entry.object_id}")
+            keep = balance(decided.label, decided.rejected_by, rng, params.spec.negatives_floor)
+        with times.stage("project"):
+            columns = _shown_at_centre(
+                project_kept(params, found, keep, decided, images), images, k
+            )
+        columns["object_id"] = np.full(len(columns["u"]), entry.object_id, object)
+        parts.append(columns)
+        object_trials = found.store.context.trials
+        trials.merge(object_trials)
+        computed.update(found.store.computed)
+        computed["contacts"] += len(found.sampled)
+        record = object_record(entry, found, keep, decided, object_trials)
+        # The prepared pose (alone at the table centre); scene_pose says where it lies.
+        records.append(
+            dataclasses.replace(
+                record, pose=ready[k].prepared.pose.ravel().tolist(), **scene_fields
+            )
+        )
+    grasps = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]} if parts else None
+    return SceneResult(draw, records, scene, images, grasps, trials, times, computed)
+
+
+def _shown_at_centre(
+    columns: dict[str, np.ndarray], images: SceneImages, k: int
+) -> dict[str, np.ndarray]:
+    """The rows of views where the grasp's centre pixel shows object ``k`` or the table,
+    not another object (there the pixel belongs to the object in front)."""
+    views, height, width = images.instance.shape
+    u = np.clip(np.rint(columns["u"]).astype(int), 0, width - 1)
+    v = np.clip(np.rint(columns["v"]).astype(int), 0, height - 1)
+    inside = (columns["u"] >= -0.5) & (columns["u"] < width - 0.5)
+    inside &= (columns["v"] >= -0.5) & (columns["v"] < height - 0.5)
+    seen = images.instance[columns["image_id"], v, u]
+    keep = inside & ((seen == k + 1) | (seen == 0))
+    return {key: values[keep] for key, values in columns.items()}
