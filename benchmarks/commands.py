@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from gmd.benchmarks import scenes_command
 from gmd.services.job_options import add_job_options, spec_from_args
 
 
@@ -27,6 +28,7 @@ def register(commands) -> None:
     _approach_parser(kinds)
     _corpus_parser(kinds)
     _fill_in_parser(kinds)
+    scenes_command.add_parser(kinds)
 
 
 def _trials_parser(kinds) -> None:

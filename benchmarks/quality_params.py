@@ -47,7 +47,7 @@ class NetParams:
     seed: int = 0
 
 
-def _experiment_preparation() -> PrepareParams:
+def experiment_preparation() -> PrepareParams:
     # Every object keeps the size the experiment's corpora give it (the adversarial kind at
     # the gripper's opening, everything else at realistic sizes, ``experiment_corpus``);
     # only footprints wider than the whole opening shrink: the default fit (80 % of it)
@@ -65,7 +65,7 @@ class QualityParams:
         ``test_corpus`` None the training corpus is split by object instead, ``test_share``
         of it held out, another split per seed. Generated kinds of one seed share their
         shapes, so a test seed may not be a training seed (``bench_quality`` refuses)
-    prepare : how every object is prepared (see ``_experiment_preparation``)
+    prepare : how every object is prepared (see ``experiment_preparation``)
     grid_step, n_angles : candidate density; n_views, image_size, fov_deg : the images.
         A 30° field of view makes a 10 cm object about a third of a 160 px image
     operating_point, fill_in, fill_in_budget : the annotation job's fine verdict and fill-in
@@ -91,7 +91,7 @@ class QualityParams:
     train_corpus: str = "adversarial:50:1+realistic:50:3+random_urdfs:200:120"
     test_corpus: str | None = "adversarial:15:2+realistic:20:4+household"
     test_share: float = 0.25
-    prepare: PrepareParams = field(default_factory=_experiment_preparation)
+    prepare: PrepareParams = field(default_factory=experiment_preparation)
     grid_step: float = 0.015
     n_angles: int = 10
     n_views: int = 8

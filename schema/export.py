@@ -36,6 +36,7 @@ INDEX_FIELDS = (
     "shard_id",
     "image_id",
     "object_id",
+    "scene_id",
     "positives",
     "negatives",
     "scale",
@@ -283,11 +284,13 @@ def _export(dataset, fmt, root, canvas, mask_height, skip_empty, progress) -> di
 
         records = tqdm(records, total=len(dataset), desc=f"export {fmt}", unit="image")
     rows: list[dict[str, Any]] = []
-    views: dict[str, int] = {}  # images seen per object: Jacquard's k
+    views: dict[str, int] = {}  # images seen per object (or scene): Jacquard's k
     skipped = 0
     for record in records:
-        k = views.get(record.object_id, 0)
-        views[record.object_id] = k + 1
+        # A scene's views are one "object" of Jacquard's: a folder of their own.
+        subject = record.scene_id or record.object_id
+        k = views.get(subject, 0)
+        views[subject] = k + 1
         scale, offset = fit_transform(record.depth.shape, canvas)
         grasps = PlanarGrasps.from_table(record.grasps)
         if grasps.labels is None:
@@ -304,16 +307,19 @@ def _export(dataset, fmt, root, canvas, mask_height, skip_empty, progress) -> di
         gray = np.rint(resample(depth_to_gray(record.depth), scale, offset, target))
         rgb = np.repeat(gray.astype(np.uint8)[..., None], 3, axis=-1)
         if fmt == "jacquard":
-            folder = safe_folder(record.object_id)
+            folder = safe_folder(subject)
             file_id = f"{k}_{folder}"
             directory = root / folder
             directory.mkdir(exist_ok=True)
-            mask = object_mask(
-                depth,
-                resampled_intrinsics(record.intrinsics, scale, offset),
-                record.extrinsics,
-                mask_height,
-            )
+            if record.instance is not None:  # a scene: every object its mask shows
+                mask = resample(record.instance > 0, scale, offset, target) > 0
+            else:
+                mask = object_mask(
+                    depth,
+                    resampled_intrinsics(record.intrinsics, scale, offset),
+                    record.extrinsics,
+                    mask_height,
+                )
             _write_depth(directory / f"{file_id}_perfect_depth.tiff", depth)
             _write_png(directory / f"{file_id}_RGB.png", rgb)
             _write_png(directory / f"{file_id}_mask.png", mask.astype(np.uint8) * 255)
@@ -338,6 +344,7 @@ def _export(dataset, fmt, root, canvas, mask_height, skip_empty, progress) -> di
                 "shard_id": record.shard_id,
                 "image_id": record.image_id,
                 "object_id": record.object_id,
+                "scene_id": record.scene_id or "",
                 "positives": len(positives),
                 "negatives": written_negatives,
                 "scale": repr(float(scale)),

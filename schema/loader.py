@@ -169,9 +169,13 @@ class GraspImageDataset:
         self._object_of: dict[tuple[str, int], str] = {}
         for shard_id in self.dataset.shard_ids:
             group = self.dataset.images_group(shard_id)
-            names = self.dataset.objects(shard_id).column("object_id").to_pylist()
+            objects = self.dataset.objects(shard_id)
+            names = objects.column("object_id").to_pylist()
+            scenes = objects.column("scene_id").to_pylist()
             for image_id, row in enumerate(group["object_index"][...]):
-                object_id = names[row]
+                # A scene's views go together, by the scene: its objects lie in other scenes
+                # too, so a split by object would share views between the parts.
+                object_id = scenes[row] or names[row]
                 if wanted is None or object_id in wanted:
                     self._index.append((shard_id, image_id))
                     self._object_of[(shard_id, image_id)] = object_id
@@ -183,7 +187,8 @@ class GraspImageDataset:
 
     @property
     def object_ids(self) -> list[str]:
-        """The distinct objects of this dataset's images, sorted."""
+        """The distinct objects of this dataset's images (of a dataset of scenes: its
+        scenes), sorted."""
         return sorted(set(self._object_of.values()))
 
     def split(self, fractions: Mapping[str, float], seed: int = 0) -> dict[str, GraspImageDataset]:

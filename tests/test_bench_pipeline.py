@@ -277,3 +277,25 @@ def test_an_object_the_fill_in_benchmark_cannot_prepare_fails_alone(tmp_path):
     rows = _configs_task(CorpusEntry("broken", str(broken)), jobs, str(tmp_path / "c"), 2, 0)
     assert set(rows) == {"even", "ranked"}
     assert all(r["status"] == "failed" and r["error"] for r in rows.values())
+
+
+def test_the_scenes_benchmark_labels_the_same_objects_alone_and_in_scenes_and_judges(tmp_path):
+    from gmd.benchmarks.scenes import ScenesParams, bench_scenes
+
+    params = ScenesParams.quick()
+    report = bench_scenes(params, tmp_path, 1, str(tmp_path / "cache"))
+    single, scenes = report["single"], report["scenes"]
+    assert report["objects"] == single["rows"] == 6 and single["failed"] == 0
+    # Two scenes of two or three of the six objects, each a row of its own.
+    assert 4 <= scenes["rows"] <= 6 and scenes["failed"] == 0
+    for kind in (single, scenes):
+        assert 0 < kind["labelled_objects"] <= kind["rows"]
+        assert kind["cpu_per_labelled_object"] > 0
+        assert 0 <= kind["judged"] <= params.judged * kind["rows"]
+        # No kept positive's approach meets a neighbour; alone there is none to meet.
+        assert kind["approach_meets_neighbour"] == 0
+    assert single["judged"] > 0 and 0 <= single["judge_accepts"] <= 1
+    assert report["cpu_ratio"] == pytest.approx(
+        scenes["cpu_per_labelled_object"] / single["cpu_per_labelled_object"]
+    )
+    assert len(report["goals"]) == 3

@@ -126,6 +126,36 @@ def test_a_concave_object_is_decomposed_into_its_own_parts_and_cached(tmp_path):
     assert len(convex_parts(resting_box((0.04, 0.04, 0.04), 0.1), JudgeParams())) == 1
 
 
+def _beside(dx: float) -> np.ndarray:
+    transform = np.eye(4)
+    transform[0, 3] = dx
+    return transform
+
+
+def test_in_a_scene_a_neighbour_in_the_way_or_dragged_along_fails_the_attempt():
+    """A 3 cm box and a copy beside it along the closing axis, each 0.1 kg: centred under
+    the path of the open finger, the neighbour fails the approach; touching the box, both
+    inside the opening, one finger closes on the neighbour, not the box; 30 cm away the
+    same grasp holds the box alone. A small box lying on its top rides up with it: the
+    lift drags a neighbour along, a failure."""
+    gripper = GripperSpec()
+    box = resting_box((0.03, 0.04, 0.05), 0.1)
+    grasp = (0.0, 0.0, 0.025, 0.0)  # closing along x, across the 3 cm side
+    under_finger = gripper.max_opening / 2 + gripper.finger_thickness / 2
+
+    def outcomes(dx: float, at=grasp) -> Counter:
+        judge = Judge(box, gripper, STATIC, neighbours=[(box, _beside(dx))])
+        return judge.success_rate(at, np.random.default_rng(2), 6)[1]
+
+    assert outcomes(0.30) == Counter(held=6)
+    assert outcomes(under_finger) == Counter(approach=6)
+    assert outcomes(0.03, at=(0.015, 0.0, 0.025, 0.0)) == Counter(closing=6)
+    rider, on_top = resting_box((0.02, 0.02, 0.01), 0.02), np.eye(4)
+    on_top[2, 3] = 0.05
+    judge = Judge(box, gripper, STATIC, neighbours=[(rider, on_top)])
+    assert judge.success_rate(grasp, np.random.default_rng(2), 6)[1] == Counter(neighbour=6)
+
+
 def test_the_judge_loads_nothing_of_the_metrics_or_pybullet():
     code = (
         "import sys, gmd.workers.judge, gmd.workers.judge_attempts; import mujoco;"

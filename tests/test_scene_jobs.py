@@ -15,6 +15,7 @@ from gmd.workers.objects import prepare_entry
 from gmd.workers.params import JobParams
 from gmd.workers.pipeline import process_shard
 from gmd.workers.scene_draws import SceneDraw, scene_draws
+from gmd.workers.scenes import in_approach, surface_samples
 
 
 def _corpus(folder) -> list[CorpusEntry]:
@@ -99,22 +100,6 @@ def test_a_scene_whose_object_fails_fails_alone_with_the_reason(scene_dataset):
     assert {r["status"] for r in others} == {"ok"}
 
 
-def _inside_approach(points: np.ndarray, grasp: dict, gripper) -> np.ndarray:
-    """Which ``points`` (world) lie in what the open hand sweeps coming straight down onto
-    ``grasp``: a column above each finger (from its tip up) and above the palm."""
-    c, s = np.cos(grasp["phi"]), np.sin(grasp["phi"])
-    local = points - [grasp["x"], grasp["y"], grasp["z"]]
-    x = local[:, 0] * c + local[:, 1] * s
-    y = -local[:, 0] * s + local[:, 1] * c
-    z = local[:, 2]
-    half, t, w = gripper.max_opening / 2, gripper.finger_thickness, gripper.finger_width
-    fingers = (np.abs(np.abs(x) - (half + t / 2)) <= t / 2) & (np.abs(y) <= w / 2)
-    fingers &= z >= -gripper.tip_depth
-    length, across, _ = gripper.palm_size
-    palm = (np.abs(x) <= length / 2) & (np.abs(y) <= across / 2) & (z >= gripper.reach)
-    return fingers | palm
-
-
 def test_no_kept_positive_touches_a_neighbour_on_the_way_down(scene_dataset):
     """Independent of PyBullet and of the clearance metric: each scene rebuilt from its
     record (the prepared meshes moved by ``scene_pose``), each neighbour's surface sampled
@@ -131,8 +116,7 @@ def test_no_kept_positive_touches_a_neighbour_on_the_way_down(scene_dataset):
         for row in rows:
             mesh = prepared[row["object_id"]].prepared.mesh.copy()
             mesh.apply_transform(np.reshape(row["scene_pose"], (4, 4)))
-            samples, _ = trimesh.sample.sample_surface(mesh, 20000, seed=0)
-            surfaces[row["object_id"]] = np.vstack([samples, mesh.vertices])
+            surfaces[row["object_id"]] = surface_samples(mesh)
         distinct = {
             (g["object_id"], g["x"], g["y"], g["z"], g["phi"])
             for g in positives
@@ -142,7 +126,7 @@ def test_no_kept_positive_touches_a_neighbour_on_the_way_down(scene_dataset):
             grasp = {"x": x, "y": y, "z": z, "phi": phi}
             for other, points in surfaces.items():
                 if other != object_id:
-                    touched = _inside_approach(points, grasp, params.gripper)
+                    touched = in_approach(points, grasp, params.gripper)
                     assert not touched.any(), (scene, object_id, other, grasp)
             checked += 1
         # The check can fail: the trials' negatives whose approach collided include grasps
@@ -152,7 +136,44 @@ def test_no_kept_positive_touches_a_neighbour_on_the_way_down(scene_dataset):
                 grasp = {k: g[k] for k in ("x", "y", "z", "phi")}
                 others = [p for o, p in surfaces.items() if o != g["object_id"]]
                 blocked_negatives += any(
-                    _inside_approach(points, grasp, params.gripper).any() for points in others
+                    in_approach(points, grasp, params.gripper).any() for points in others
                 )
     assert checked > 10
     assert blocked_negatives > 0
+
+
+def test_a_scene_view_exports_to_jacquard_with_every_positive_and_the_instance_mask(
+    scene_dataset, tmp_path
+):
+    import csv
+
+    from PIL import Image
+
+    from gmd.schema.export import export_dataset
+
+    ds, *_ = scene_dataset
+    summary = export_dataset(ds.url, "jacquard", tmp_path / "jacquard", "native", skip_empty=False)
+    images = list(ds.iter_images())
+    assert summary["images"] == len(images)
+    with open(tmp_path / "jacquard" / "index.csv") as handle:
+        index = list(csv.DictReader(handle))
+    for row, image in zip(index, images, strict=True):
+        assert row["scene_id"] == image.scene_id and row["folder"].startswith(image.scene_id)
+        labels = image.grasps.column("label").to_numpy()
+        assert int(row["positives"]) == int(labels.sum())  # every object's positives
+        lines = tmp_path / "jacquard" / row["folder"] / f"{row['file_id']}_grasps.txt"
+        assert len(lines.read_text().splitlines()) == int(labels.sum())
+        mask = np.asarray(Image.open(lines.with_name(f"{row['file_id']}_mask.png"))) > 0
+        assert np.array_equal(mask, image.instance > 0)  # same size: no resampling
+
+
+def test_the_training_loader_keeps_a_scenes_views_together(scene_dataset):
+    from gmd.schema import GraspImageDataset
+
+    ds, _, draws, _ = scene_dataset
+    images = GraspImageDataset(ds)
+    # The failed scene has no views; the others go by scene, not by object.
+    assert images.object_ids == [d.object_id for d in draws[:3]]
+    parts = images.split({"train": 0.67, "test": 0.33}, seed=0)
+    assert set(parts["train"].object_ids).isdisjoint(parts["test"].object_ids)
+    assert len(parts["train"]) + len(parts["test"]) == len(images) == 6

@@ -128,9 +128,9 @@ def flat_box(private_cache, write_box):
 
 def test_trials_among_neighbours_fail_on_a_touched_or_dragged_neighbour(flat_box):
     """The target at the table's centre and a copy beside it, along the target's short
-    side: a finger that comes down on the neighbour fails the approach, jaws that squeeze
-    both lift the neighbour too (a failure), and with the neighbour far away the same
-    grasp lifts the target alone."""
+    side: a neighbour under the finger's path fails the approach, jaws that squeeze both
+    lift the neighbour too (a failure), and with the neighbour far away the same grasp
+    lifts the target alone."""
     from gmd.workers.physics import world_for
 
     gripper, box = flat_box
@@ -149,8 +149,9 @@ def test_trials_among_neighbours_fail_on_a_touched_or_dragged_neighbour(flat_box
 
     alone = trial(0.3)
     assert alone["sim_success"] == [1.0] and alone["neighbour_disturbed_aux"] == [0.0]
-    # 5 mm apart: the finger (1 cm thick) cannot come down between them.
-    near = trial(0.005)
+    # Centred under the path of the open finger: the approach comes down on it.
+    under_finger = gripper.max_opening / 2 + gripper.finger_thickness / 2
+    near = trial(under_finger - side)
     assert near["approach_collision"] == [1.0] and near["sim_success"] == [0.0]
     # Touching, and both inside the opening: the jaws close on the pair and lift both.
     assert 2 * side < gripper.max_opening - 2 * gripper.finger_thickness

@@ -69,6 +69,9 @@ class JudgeParams:
     held_slip: float = 0.02  # m
     held_tilt: float = 0.35  # rad (20 degrees)
     table_friction: float = 0.5
+    # In a scene: a neighbour that moved this far during the attempt was dragged or lifted
+    # with the object, and the attempt failed ("neighbour").
+    neighbour_tolerance: float = 0.02  # m
     # Convex decomposition (CoACD): concavity threshold and most parts; meshes whose volume
     # is at least convex_ratio of their hull's are taken as their hull.
     coacd_threshold: float = 0.08
@@ -103,6 +106,13 @@ class JudgeObject:
             np.asarray(mesh.faces, np.int64),
             float(mass),
             np.asarray(com, np.float64),
+        )
+
+    def moved(self, transform: np.ndarray) -> JudgeObject:
+        """The object moved by ``transform`` (where it lies in a scene)."""
+        rotation, shift = transform[:3, :3], transform[:3, 3]
+        return JudgeObject(
+            self.vertices @ rotation.T + shift, self.faces, self.mass, rotation @ self.com + shift
         )
 
     def content_hash(self) -> str:
@@ -218,12 +228,37 @@ def object_inertia(obj: JudgeObject) -> np.ndarray:
     return np.asarray(mesh.moment_inertia) * obj.mass / mesh.volume
 
 
+def _free_body(name: str, parts: list[np.ndarray], obj: JudgeObject) -> tuple[str, str]:
+    """MJCF of a free body of convex mesh parts, and its assets: geoms ``<name><i>``."""
+    inertia = object_inertia(obj)
+    full_inertia = _numbers(inertia[[0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]])
+    assets = "".join(
+        f'<mesh name="{name}_part{i}" vertex="{_numbers(p)}"/>' for i, p in enumerate(parts)
+    )
+    geoms = "".join(
+        f'<geom name="{name}{i}" type="mesh" mesh="{name}_part{i}" group="1"/>'
+        for i in range(len(parts))
+    )
+    body = (
+        f'<body name="{name}"><freejoint name="{name}"/>'
+        f'<inertial pos="{_numbers(obj.com)}" mass="{obj.mass}" fullinertia="{full_inertia}"/>'
+        f"{geoms}</body>"
+    )
+    return body, assets
+
+
 def judge_mjcf(
-    parts: list[np.ndarray], obj: JudgeObject, gripper: GripperSpec, params: JudgeParams
+    parts: list[np.ndarray],
+    obj: JudgeObject,
+    gripper: GripperSpec,
+    params: JudgeParams,
+    neighbours: list[tuple[list[np.ndarray], JudgeObject]] = (),
 ) -> str:
     """MJCF text of the table, the object (free, its convex parts as mesh geoms) and the
     gripper: a palm on x, y, z slides and a yaw hinge, two fingers on slides closing along
-    the palm's x, each pushed by a motor of at most the gripper's force limit.
+    the palm's x, each pushed by a motor of at most the gripper's force limit. In a scene,
+    each neighbour (its parts and itself, where it lies) is a free body ``neighbour<j>``,
+    after the hand, so the object's and the hand's joints keep their places in ``qpos``.
 
     The hand's origin is the grasp point (the centre between the fingers at grasp-plane
     height), as in the gripper's URDF, so hand joint positions are grasp poses.
@@ -238,13 +273,11 @@ def judge_mjcf(
     # silent and the whole motor force presses on the object.
     finger_damping = gripper.force_limit / params.close_speed
     hand_mass = gripper.palm_mass + 2 * gripper.finger_mass
-    inertia = object_inertia(obj)
     force_range = f"{-gripper.force_limit} {gripper.force_limit}"
-    assets = "".join(f'<mesh name="part{i}" vertex="{_numbers(p)}"/>' for i, p in enumerate(parts))
-    object_geoms = "".join(
-        f'<geom name="object{i}" type="mesh" mesh="part{i}" group="1"/>' for i in range(len(parts))
-    )
-    full_inertia = _numbers(inertia[[0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]])
+    object_body, assets = _free_body("object", parts, obj)
+    others = [_free_body(f"neighbour{j}", *n) for j, n in enumerate(neighbours)]
+    assets += "".join(a for _, a in others)
+    neighbour_bodies = "".join(b for b, _ in others)
 
     def finger(name: str, sign: int) -> str:
         size = (t / 2, w / 2, length / 2)
@@ -271,11 +304,7 @@ def judge_mjcf(
 <asset>{assets}</asset>
 <worldbody>
 <geom name="table" type="plane" size="2 2 0.05"/>
-<body name="object">
-<freejoint name="object"/>
-<inertial pos="{_numbers(obj.com)}" mass="{obj.mass}" fullinertia="{full_inertia}"/>
-{object_geoms}
-</body>
+{object_body}
 <body name="hand" gravcomp="1">
 <inertial pos="0 0 {palm_z}" mass="{gripper.palm_mass}"
  diaginertia="{_box_inertia(gripper.palm_mass, palm)}"/>
@@ -286,6 +315,7 @@ def judge_mjcf(
 <geom name="palm" type="box" size="{_numbers(np.asarray(palm) / 2)}" pos="0 0 {palm_z}"/>
 {finger("finger_left", 1)}{finger("finger_right", -1)}
 </body>
+{neighbour_bodies}
 </worldbody>
 <actuator>
 <position name="hand_x" joint="hand_x" kp="{hand_gain}"/>

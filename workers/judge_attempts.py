@@ -14,7 +14,8 @@ from gmd.workers.gripper import GripperSpec
 from gmd.workers.judge import GRAVITY, JudgeObject, JudgeParams, convex_parts, judge_mjcf
 
 # Why an attempt failed, in the order the attempt can fail; "held" is a success.
-OUTCOMES = ("approach", "closing", "lift", "tug", "shake", "unstable", "held")
+# "neighbour": in a scene, a neighbour was dragged or lifted with the object.
+OUTCOMES = ("approach", "closing", "lift", "neighbour", "tug", "shake", "unstable", "held")
 
 
 @dataclass(frozen=True)
@@ -46,14 +47,18 @@ class AttemptNoise:
 
 
 class Judge:
-    """One object in MuJoCo with the gripper; ``attempt`` runs one grasp attempt.
+    """One object in MuJoCo with the gripper, in a scene among its neighbours;
+    ``attempt`` runs one grasp attempt.
 
     Parameters
     ----------
-    obj : the prepared object
+    obj : the prepared object, where it lies
     gripper : the gripper whose grasps are judged
     params : the attempt, the noise and the label rule
     cache_dir : cache root for the convex decomposition (none: not cached)
+    neighbours : in a scene, each other object as prepared (resting alone at the table
+        centre) and the transform to where it lies; their decompositions are made once, as
+        prepared, and moved
     """
 
     def __init__(
@@ -62,13 +67,19 @@ class Judge:
         gripper: GripperSpec,
         params: JudgeParams = JudgeParams(),
         cache_dir: Path | None = None,
+        neighbours: list[tuple[JudgeObject, np.ndarray]] = (),
     ):
         import mujoco
 
         self._mj = mujoco
         self.obj, self.gripper, self.params = obj, gripper, params
         self.parts = convex_parts(obj, params, cache_dir)
-        self.model = mujoco.MjModel.from_xml_string(judge_mjcf(self.parts, obj, gripper, params))
+        placed = [
+            ([p @ t[:3, :3].T + t[:3, 3] for p in convex_parts(o, params, cache_dir)], o.moved(t))
+            for o, t in neighbours
+        ]
+        mjcf = judge_mjcf(self.parts, obj, gripper, params, placed)
+        self.model = mujoco.MjModel.from_xml_string(mjcf)
         # A diverging step must end the attempt as "unstable", not silently reset the world.
         self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
         self.data = mujoco.MjData(self.model)
@@ -82,6 +93,10 @@ class Judge:
         )
         self._hand_geoms = np.array([model.geom("palm").id, *self._fingers], np.int64)
         self._table = model.geom("table").id
+        self._neighbours = [model.body(f"neighbour{j}").id for j in range(len(placed))]
+        self._neighbour_geoms = np.array(
+            [g for g in range(model.ngeom) if model.geom_bodyid[g] in self._neighbours], np.int64
+        )
         self._membership: dict[bytes, np.ndarray] = {}
         self._nominal = {
             "mass": float(model.body_mass[self._object]),
@@ -89,19 +104,33 @@ class Judge:
             "ipos": model.body_ipos[self._object].copy(),
             "friction": model.geom_friction[self._fingers].copy(),
         }
-        self.top = float(obj.vertices[:, 2].max())
+        # The approach starts above everything: the object and every neighbour.
+        self.top = max(float(o.vertices[:, 2].max()) for o in [obj, *(o for _, o in placed)])
         self._rest = self._settle()
 
     # -- state ----------------------------------------------------------------------------
 
     def _settle(self) -> np.ndarray:
-        """The object's free-joint position after resting on the table with the hand away."""
+        """Every free joint's position (the object's, its neighbours') after resting on the
+        table with the hand away."""
         mj, data = self._mj, self.data
         mj.mj_resetData(self.model, data)
         self._park_hand()
         mj.mj_forward(self.model, data)
         mj.mj_step(self.model, data, nstep=int(0.2 / self.params.timestep))
-        return data.qpos[:7].copy()
+        return data.qpos.copy()
+
+    def _neighbours_moved(self) -> bool:
+        """Whether a neighbour's centre of mass moved more than the tolerance from rest."""
+        if not self._neighbours:
+            return False
+        now = self.data.xipos[self._neighbours]
+        return bool(
+            np.any(
+                np.linalg.norm(now - self._neighbours_at_rest, axis=1)
+                > self.params.neighbour_tolerance
+            )
+        )
 
     def _park_hand(self) -> None:
         high = self.top + 0.5
@@ -162,13 +191,14 @@ class Judge:
         x, y, z, phi = x + noise.dx, y + noise.dy, z + noise.dz, phi + noise.dphi
         self._apply_noise(noise)
         mj.mj_resetData(model, data)
-        data.qpos[:7] = self._rest
-        # The tips start approach_clearance above the object's top.
+        data.qpos[:] = self._rest
+        # The tips start approach_clearance above the object's top (and its neighbours').
         start = self.top + p.approach_clearance + self.gripper.tip_depth
         data.qpos[7:11] = (x, y, start, phi)
         data.ctrl[:4] = (x, y, start, phi)
         data.ctrl[4:6] = -p.open_force
         mj.mj_forward(model, data)
+        self._neighbours_at_rest = data.xipos[self._neighbours].copy()
         weight = self._nominal["mass"] * noise.mass_factor * GRAVITY
         try:
             if not self._approach(start, z):
@@ -192,6 +222,8 @@ class Judge:
             self._run(p.hold_time)
             if not held():
                 return "lift"
+            if self._neighbours_moved():
+                return "neighbour"
             for direction in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, -1)):
                 data.xfrc_applied[self._object, :3] = p.tug_fraction * weight * np.array(direction)
                 self._run(p.tug_time)
@@ -230,11 +262,12 @@ class Judge:
             self._step()
 
     def _approach(self, start: float, z: float) -> bool:
-        """Lower the open hand from ``start`` to ``z``; False when it touches the object
-        or the table on the way (then the grasp lands on the object or cannot be reached)."""
+        """Lower the open hand from ``start`` to ``z``; False when it touches the object, a
+        neighbour or the table on the way (then the grasp lands on something or cannot be
+        reached)."""
         n = self._steps(max(start - z, 0.0) / self.params.approach_speed)
         settle = self._steps(0.05)
-        obstacles = np.r_[self._object_geoms, self._table]
+        obstacles = np.r_[self._object_geoms, self._neighbour_geoms, self._table]
         for i in range(1, n + settle + 1):
             self.data.ctrl[2] = start + (z - start) * min(i / n, 1.0)
             self._step()
@@ -286,8 +319,10 @@ def judge_grasps(
     params: JudgeParams = JudgeParams(),
     rng: np.random.Generator | None = None,
     cache_dir: Path | None = None,
+    neighbours: list[tuple[JudgeObject, np.ndarray]] = (),
 ) -> tuple[np.ndarray, Counter]:
-    """Success rates of ``grasps`` on one object.
+    """Success rates of ``grasps`` on one object (in a scene, among ``neighbours``, as
+    ``Judge`` takes them).
 
     Parameters
     ----------
@@ -298,7 +333,7 @@ def judge_grasps(
     rates : (n,) float64 in [0, 1], the share of ``params.attempts`` noisy attempts that held
     outcomes : Counter of every attempt's outcome (OUTCOMES)
     """
-    judge = Judge(obj, gripper, params, cache_dir)
+    judge = Judge(obj, gripper, params, cache_dir, neighbours)
     rng = np.random.default_rng(0) if rng is None else rng
     rates = np.zeros(len(grasps))
     total: Counter = Counter()

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from gmd.evaluator.decision import Decision
 from gmd.evaluator.registry import Decider
 from gmd.schema.files import redact_paths
 from gmd.schema.tables import ObjectRecord
@@ -167,7 +168,7 @@ def _annotate_scene(
         placed = PreparedEntry(ready[k].content_hash, lying[k])
         found = metrics_of(own, placed, params, times, neighbours, obstacles)
         with times.stage("labelling"):
-            decided = label_grasps(found.store, params, decider)
+            decided = among_neighbours(label_grasps(found.store, params, decider), found.store)
         times.groups.update(found.store.seconds)
         with times.stage("balance"):
             rng = object_rng(seed, f"{sid}\0{entry.object_id}")
@@ -191,6 +192,32 @@ def _annotate_scene(
         )
     grasps = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]} if parts else None
     return SceneResult(draw, records, scene, images, grasps, trials, times, computed)
+
+
+def among_neighbours(decided: Decision, store) -> Decision:
+    """The labels with a veto for clutter: a positive whose nominal trial came down on
+    something (``approach_collision``) or moved a neighbour (``neighbour_disturbed_aux``),
+    or whose swept fingers and palm meet the object or a neighbour (``approach_clearance``
+    below 0), is a negative, rejected by the fine stage.
+
+    The evaluator was trained on single objects, where these go together with a negative
+    label; among neighbours it kept such grasps (9 of 114 positives of a 12-scene run met a
+    neighbour on the way down, each one with its nominal trial's approach collided).
+    """
+    values, aux = store.values, store.aux
+    disturbed = aux.get("neighbour_disturbed_aux", np.full(len(store), np.nan))
+    with np.errstate(invalid="ignore"):
+        blocked = (
+            (values["approach_collision"] == 1)
+            | (disturbed == 1)
+            | (values["approach_clearance"] < 0)
+        )
+    veto = (decided.label == 1) & blocked
+    if not veto.any():
+        return decided
+    label, rejected_by = decided.label.copy(), decided.rejected_by.copy()
+    label[veto], rejected_by[veto] = 0, "fine"
+    return dataclasses.replace(decided, label=label, rejected_by=rejected_by)
 
 
 def _shown_at_centre(

@@ -180,3 +180,27 @@ def render_scene(
     renderer = renderer_for(camera.width, camera.height)
     depth, instance = renderer.render_scene(meshes, intrinsics, extrinsics, camera.table_size)
     return SceneImages(depth, instance, intrinsics, extrinsics)
+
+
+def in_approach(points: np.ndarray, grasp: dict[str, float], gripper: GripperSpec) -> np.ndarray:
+    """(n,) bool: which ``points`` (world, metres) lie in what the open hand sweeps coming
+    straight down onto ``grasp`` (``x``, ``y``, ``z``, ``phi``): a column above each finger
+    from its tip up, and one above the palm from its underside up. On the geometry alone,
+    apart from PyBullet and from the clearance metric."""
+    c, s = np.cos(grasp["phi"]), np.sin(grasp["phi"])
+    local = np.asarray(points, np.float64) - [grasp["x"], grasp["y"], grasp["z"]]
+    x = local[:, 0] * c + local[:, 1] * s
+    y = -local[:, 0] * s + local[:, 1] * c
+    z = local[:, 2]
+    half, t, w = gripper.max_opening / 2, gripper.finger_thickness, gripper.finger_width
+    fingers = (np.abs(np.abs(x) - (half + t / 2)) <= t / 2) & (np.abs(y) <= w / 2)
+    fingers &= z >= -gripper.tip_depth
+    length, across, _ = gripper.palm_size
+    palm = (np.abs(x) <= length / 2) & (np.abs(y) <= across / 2) & (z >= gripper.reach)
+    return fingers | palm
+
+
+def surface_samples(mesh: trimesh.Trimesh, count: int = 20000, seed: int = 0) -> np.ndarray:
+    """(count + v, 3): points drawn on ``mesh``'s surface, and its vertices."""
+    samples, _ = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    return np.vstack([samples, mesh.vertices])
