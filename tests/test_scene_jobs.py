@@ -177,3 +177,31 @@ def test_the_training_loader_keeps_a_scenes_views_together(scene_dataset):
     parts = images.split({"train": 0.67, "test": 0.33}, seed=0)
     assert set(parts["train"].object_ids).isdisjoint(parts["test"].object_ids)
     assert len(parts["train"]) + len(parts["test"]) == len(images) == 6
+
+
+def test_a_scene_that_crashes_fails_alone_and_the_shard_goes_on(tmp_path, monkeypatch):
+    """A crash inside a scene (injected into its settling: a bug or a native failure) fails
+    that scene with the error and where it rose; the shard's next scene is written."""
+    from gmd.workers import scene_pipeline
+
+    entries = _corpus(tmp_path)
+    params = JobParams.of(
+        scene_objects="2:2", grid_step=0.02, angles=4, views=1, image_size=96,
+        target_size=0, evaluator="provisional",
+    )  # fmt: skip
+    settle = scene_pipeline.settle_scene
+
+    def crashing(index, *args, **kwargs):
+        if index == 0:
+            raise RuntimeError("the engine gave up")
+        return settle(index, *args, **kwargs)
+
+    monkeypatch.setattr(scene_pipeline, "settle_scene", crashing)
+    draws = [SceneDraw(0, tuple(entries[:2])), SceneDraw(1, tuple(entries[2:4]))]
+    root = tmp_path / "dataset"
+    create_dataset(root, job={}, gripper=params.gripper.to_dict(), evaluator={})
+    summary = process_shard("shard-00000", draws, params, str(root), str(tmp_path / "cache"))
+    rows = {(o.object_id, o.status): o.error for o in summary.objects}
+    crashed = [error for (object_id, status), error in rows.items() if status == "failed"]
+    assert len(crashed) == 2 and all("RuntimeError: the engine gave up (at " in e for e in crashed)
+    assert summary.counts.images == 1 and summary.counts.objects == 4

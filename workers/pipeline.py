@@ -109,9 +109,7 @@ def process_object(
         result = ObjectResult(_failed(entry, str(error)))
     except Exception as error:  # a bug or a native failure must not cost the shard
         discard_worlds()
-        last = traceback.extract_tb(error.__traceback__)[-1]
-        reason = f"{type(error).__name__}: {error} (at {Path(last.filename).name}:{last.lineno})"
-        result = ObjectResult(_failed(entry, reason))
+        result = ObjectResult(_failed(entry, failure_reason(error)))
     record = dataclasses.replace(
         result.record,
         # The reason is read by whoever reads the dataset: file names, no paths of this machine.
@@ -120,6 +118,12 @@ def process_object(
         cpu_seconds=time.process_time() - cpu_started,
     )
     return dataclasses.replace(result, record=record)
+
+
+def failure_reason(error: Exception) -> str:
+    """An unexpected error as an object's reason: its type, message and where it rose."""
+    last = traceback.extract_tb(error.__traceback__)[-1]
+    return f"{type(error).__name__}: {error} (at {Path(last.filename).name}:{last.lineno})"
 
 
 def _failed(entry: CorpusEntry, reason: str) -> ObjectRecord:

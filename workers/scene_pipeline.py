@@ -30,7 +30,7 @@ from gmd.workers.meshes import MeshRejected
 from gmd.workers.objects import PreparedEntry, metrics_of, object_rng, prepare_entry
 from gmd.workers.params import JobParams
 from gmd.workers.physics import discard_worlds
-from gmd.workers.pipeline import label_grasps, object_record, project_kept
+from gmd.workers.pipeline import failure_reason, label_grasps, object_record, project_kept
 from gmd.workers.preparation import PreparedObject
 from gmd.workers.scene_draws import SceneDraw
 from gmd.workers.scenes import Scene, SceneImages, render_scene, settle_scene
@@ -78,6 +78,9 @@ def process_scene(
         result = _failed(draw, str(error))
     except _ObjectFailed as failure:
         result = _failed(draw, failure.reason, failure.entry)
+    except Exception as error:  # a bug or a native failure must not cost the shard
+        discard_worlds()
+        result = _failed(draw, failure_reason(error))
     seconds = (time.perf_counter() - started) / max(len(result.records), 1)
     cpu = (time.process_time() - cpu_started) / max(len(result.records), 1)
     # A scene's time is shared among its objects: each record carries its share.
