@@ -211,3 +211,20 @@ def test_robust_force_closure_drops_near_the_edge_of_the_friction_cone():
     robust = perturbed.metrics["force_closure"].reshape(2, len(offsets)).mean(axis=1)
     assert robust[0] == 1.0
     assert 0.0 < robust[1] < 1.0
+
+
+def test_the_wrench_volume_of_nearly_degenerate_wrenches_is_measured_not_raised():
+    """Wrenches on a hyperplane of the 6-d space make qhull fail (as its exact merging
+    failed on two grasps of a 1,000-scene job, and failed their shards); the volume then
+    comes from joggled input: about zero, never an exception that fails the object."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    from gmd.workers.wrench import _hull_volume
+
+    rng = np.random.default_rng(0)
+    flat = np.hstack([rng.normal(size=(32, 5)), np.zeros((32, 1))])
+    with pytest.raises(QhullError):
+        ConvexHull(flat)
+    solid = rng.normal(size=(32, 6))
+    assert _hull_volume(solid) == pytest.approx(ConvexHull(solid).volume)
+    assert 0.0 <= _hull_volume(flat) < 1e-6 * _hull_volume(solid)

@@ -300,9 +300,16 @@ def _facets(maps, wrenches, lattice: _Lattice, friction: float, params: WrenchPa
 
 
 def _hull_volume(points: np.ndarray) -> float:
-    from scipy.spatial import ConvexHull
+    """The volume of the points' hull. Where qhull's exact merging fails on nearly
+    degenerate input (seen: "wide merge" topology errors on symmetric contact pairs, 2
+    grasps in a 1,000-scene job), the input is joggled ('QJ', perturbations around 1e-11
+    of its width), which always gives a hull; the volume moves by as little."""
+    from scipy.spatial import ConvexHull, QhullError
 
-    return float(ConvexHull(points).volume)
+    try:
+        return float(ConvexHull(points).volume)
+    except QhullError:
+        return float(ConvexHull(points, qhull_options="QJ").volume)
 
 
 def epsilon_by_hull(wrenches: np.ndarray) -> tuple[float, float]:
