@@ -163,6 +163,8 @@ def _measure(
     for scene in scenes:  # None: the single objects, each alone
         members = [r for r in rows if r["scene_id"] == scene and r["status"] == "ok"]
         chosen = _sample([g for g in positives.values() if g["scene_id"] == scene], params)
+        # Each object's surface where it lies, sampled once for the scene's judged grasps.
+        surfaces = {r["object_id"]: _surface(r, prepared) for r in members} if scene else {}
         for object_id in sorted({g["object_id"] for g in chosen}):
             target = next(r for r in members if r["object_id"] == object_id)
             others = [r for r in members if r is not target] if scene else []
@@ -173,7 +175,10 @@ def _measure(
                 rate, seen = judge.success_rate(pose, rng)
                 rates.append(rate)
                 outcomes.update(seen)
-                meets += _meets_neighbour(grasp, others, prepared, job)
+                meets += any(
+                    in_approach(surfaces[row["object_id"]], grasp, job.gripper).any()
+                    for row in others
+                )
     accepted = int(judge_labels(np.array(rates), params.judge).sum()) if rates else 0
     return {
         "wall_seconds": wall,
@@ -232,10 +237,6 @@ def _judge(target, others, prepared, job, params, cache) -> Judge:
     return Judge(obj.moved(transform), job.gripper, params.judge, cache, neighbours)
 
 
-def _meets_neighbour(grasp, others, prepared, job) -> bool:
-    for row in others:
-        _, transform = _placed(row, prepared)
-        mesh = prepared[row["object_id"]].mesh.copy().apply_transform(transform)
-        if in_approach(surface_samples(mesh), grasp, job.gripper).any():
-            return True
-    return False
+def _surface(row: dict[str, Any], prepared: dict) -> np.ndarray:
+    _, transform = _placed(row, prepared)
+    return surface_samples(prepared[row["object_id"]].mesh.copy().apply_transform(transform))

@@ -164,6 +164,14 @@ class ShardImages:
         objects = dataset.objects(shard_id)
         self.object_ids = objects.column("object_id").to_pylist()
         self.scene_ids = objects.column("scene_id").to_pylist()
+        # A scene's rows are consecutive: its first row -> its object ids, in instance order.
+        self._scenes: dict[int, list[str]] = {}
+        first = 0
+        for row, scene in enumerate(self.scene_ids):
+            if row == 0 or scene != self.scene_ids[row - 1]:
+                first = row
+            if scene is not None:
+                self._scenes.setdefault(first, []).append(self.object_ids[row])
         self.object_index = self.group["object_index"][...]
         self.instance = self.group["instance"] if "instance" in self.group else None
         self.intrinsics = self.group["intrinsics"][...]
@@ -181,14 +189,7 @@ class ShardImages:
 
     def scene_objects(self, image_id: int) -> tuple[str, ...]:
         """The object ids of the image's scene in instance order (none for an object)."""
-        first = int(self.object_index[image_id])
-        scene = self.scene_ids[first]
-        if scene is None:
-            return ()
-        last = first
-        while last + 1 < len(self.scene_ids) and self.scene_ids[last + 1] == scene:
-            last += 1
-        return tuple(self.object_ids[first : last + 1])
+        return tuple(self._scenes.get(int(self.object_index[image_id]), ()))
 
     def rows(self, image_id: int) -> pa.Table:
         """The image's rows of grasps.parquet (none for an image without grasps)."""
