@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from gmd.benchmarks import scenes_command
+from gmd.benchmarks.quality_scenes_command import add_scene_options, run_scenes
 from gmd.services.job_options import add_job_options, spec_from_args
 
 
@@ -366,6 +367,7 @@ def _quality_parser(kinds) -> None:
         "--out", default="quality-report", help="report directory (default quality-report)"
     )
     quality.add_argument("--json", action="store_true", help="print the JSON report")
+    add_scene_options(quality)
     quality.set_defaults(handler=_quality)
 
 
@@ -412,6 +414,8 @@ def _quality(args) -> int:
 
     cache_dir = args.cache_dir or str(load_settings().cache_dir)
     with result_stream() as result:  # its jobs run on a Ray in this process
+        if args.scenes:
+            return run_scenes(args, params, cache_dir, result)
         report = bench_quality(params, args.out, args.workers, cache_dir, log)
         print(json.dumps(report, indent=2) if args.json else format_table(report), file=result)
     print(

@@ -83,7 +83,7 @@ def bench_quality(
         for an object in both corpora, or a generated test corpus whose seed a generated
         training corpus also uses (the kinds of one seed share their shapes).
     """
-    _check_generated_seeds(params)
+    check_generated_seeds(params)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
@@ -194,7 +194,7 @@ def bench_quality(
     return report
 
 
-def _check_generated_seeds(params: QualityParams) -> None:
+def check_generated_seeds(params: QualityParams) -> None:
     # Both generated kinds of one seed are the same shapes (the realistic kind rescales the
     # adversarial one), so a test seed that training uses would test seen shapes.
     def seeds(spec: str | None) -> set[int]:

@@ -145,9 +145,10 @@ class QualityParams:
         )
         return dataclasses.replace(quick, **changes)
 
-    def job_params(self) -> JobParams:
+    def job_params(self, **options: Any) -> JobParams:
         """The annotation job: a plain job with the dense recipe's options (its labels,
-        calibrated quality and kept negatives are what the networks learn from)."""
+        calibrated quality and kept negatives are what the networks learn from), and any
+        other job ``options`` (the scenes' ``scene_objects`` and ``scenes``)."""
         return JobParams.of(
             grid_step=self.grid_step,
             angles=self.n_angles,
@@ -161,4 +162,5 @@ class QualityParams:
             operating_point=self.operating_point,
             prepare=self.prepare,
             camera=CameraParams(fov_deg=self.fov_deg),
+            **options,
         )

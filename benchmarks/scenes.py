@@ -10,8 +10,8 @@ cluttered scenes (``--scene-objects``). The report gives, for each:
 - the positives whose open hand, coming straight down, meets a neighbour, on the geometry
   (goal: none).
 
-The evaluator that labels the scenes is the single-object one: none has been trained on
-scenes yet.
+Both jobs label with one evaluator (``--evaluator``): the shipped one by default, which
+was trained on single objects alone.
 """
 
 from __future__ import annotations
@@ -49,6 +49,8 @@ class ScenesParams:
         realistic objects, their footprints' short sides over 20-90 % of the opening
     scene_objects, scenes : the scene job's ``--scene-objects`` and ``--scenes``
     judged : positives the judge attempts per scene, and per single object
+    evaluator : the evaluator both jobs label with (``--evaluator``: a directory, a
+        registered name, ``default``)
     """
 
     corpus: str = "realistic:24:5"
@@ -64,6 +66,7 @@ class ScenesParams:
     judged: int = 6
     judge: JudgeParams = field(default_factory=JudgeParams)
     seed: int = 0
+    evaluator: str = "default"
 
     @classmethod
     def quick(cls) -> ScenesParams:
@@ -93,6 +96,7 @@ class ScenesParams:
             fill_in=self.fill_in,
             fill_in_budget=self.fill_in_budget,
             operating_point=self.operating_point,
+            evaluator=self.evaluator,
             prepare=experiment_preparation(),
             camera=CameraParams(),
             **(options if scenes else {}),
@@ -234,7 +238,7 @@ def _judge(target, others, prepared, job, params, cache) -> Judge:
     """The judge of one object where it lies, among ``others`` (rows of its scene)."""
     obj, transform = _placed(target, prepared)
     neighbours = [_placed(row, prepared) for row in others]
-    return Judge(obj.moved(transform), job.gripper, params.judge, cache, neighbours)
+    return Judge(obj, job.gripper, params.judge, cache, neighbours, transform)
 
 
 def _surface(row: dict[str, Any], prepared: dict) -> np.ndarray:

@@ -19,6 +19,10 @@ def add_parser(kinds) -> None:
     parser.add_argument("--scene-objects", help="MIN:MAX objects a scene holds (default 3:5)")
     parser.add_argument("--scenes", type=int, help="scenes to make (default 12)")
     parser.add_argument("--judged", type=int, help="positives judged per scene and per object")
+    parser.add_argument("--evaluator", help="the evaluator both jobs label with (default)")
+    parser.add_argument(
+        "--operating-point", help="the jobs' fine verdict: votes, precision, training (default)"
+    )
     parser.add_argument("--workers", type=int, help="CPUs of the local Ray (default all)")
     parser.add_argument("--cache-dir", help="preparation and decomposition cache")
     parser.add_argument("--quick", action="store_true", help="six objects, two scenes (CI)")
@@ -33,7 +37,7 @@ def run_command(args) -> int:
     params = ScenesParams.quick() if args.quick else ScenesParams()
     changes = {
         name: getattr(args, name)
-        for name in ("corpus", "scene_objects", "scenes", "judged")
+        for name in ("corpus", "scene_objects", "scenes", "judged", "evaluator", "operating_point")
         if getattr(args, name) is not None
     }
     params = dataclasses.replace(params, **changes)

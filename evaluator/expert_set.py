@@ -22,8 +22,8 @@ import pyarrow.parquet as pq
 from gmd.schema.files import staged
 from gmd.schema.metrics import METRIC_NAMES, METRIC_SPECS, in_force_closure
 
-# 1.1: labelled (when the label was given); 1.2: judge_success_rate
-EXPERT_SET_VERSION = "1.2"
+# 1.1: labelled (when the label was given); 1.2: judge_success_rate; 1.3: scene_id
+EXPERT_SET_VERSION = "1.3"
 ORIGINS = ("reference-auto", "labelling-page", "import")
 REFERENCE_ANNOTATOR = "gmd-mujoco-judge"
 
@@ -51,6 +51,12 @@ EXPERT_SCHEMA = pa.schema(
             True,
         ),
         _field("labelled", pa.timestamp("us", tz="UTC"), "when the label was given", True),
+        _field(
+            "scene_id",
+            pa.string(),
+            "the scene the object lies in (its grasp in the scene's frame); null = alone",
+            True,
+        ),
     ]
     + [
         _field(m.name, pa.float64(), f"metric {m.name}; null = not computed", True, m.unit)
@@ -213,7 +219,7 @@ _GRASP_DECIMALS = {"x": 4, "y": 4, "z": 4, "phi": 3}
 
 
 def _grasp_keys(table: pa.Table) -> list[tuple]:
-    columns = [table.column("object_id").to_pylist()] + [
+    columns = [table.column("scene_id").to_pylist(), table.column("object_id").to_pylist()] + [
         np.round(table.column(name).to_numpy(zero_copy_only=False), decimals).tolist()
         for name, decimals in _GRASP_DECIMALS.items()
     ]

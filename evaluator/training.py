@@ -9,7 +9,7 @@ import numpy as np
 import pyarrow as pa
 
 from gmd.evaluator.expert_set import expert_metadata, expert_metrics, retired_rule_labels
-from gmd.evaluator.fine import vote_counts
+from gmd.evaluator.fine import OPERATING_POINTS, vote_counts
 from gmd.evaluator.model import Evaluator, classification_scores, hold_out_objects
 from gmd.schema.metrics import METRIC_NAMES
 
@@ -44,6 +44,7 @@ def best_roc_threshold(y: np.ndarray, scores: np.ndarray) -> float:
     return float(best)
 
 
+TRAIN_DOMAINS = ("all", "single", "scenes")
 PAPER_LABELS = "human experts' labels of the paper's grasps (section 5.1)"
 
 
@@ -118,6 +119,7 @@ def compare_evaluators(
     test_fraction: float = 0.3,
     seed: int = 0,
     friction: float | None = None,
+    train_on: str = "all",
     **train_params,
 ) -> dict[str, Any]:
     """Accuracy, precision and recall on held-out objects of the coarse model, the fine model
@@ -128,38 +130,50 @@ def compare_evaluators(
     the paper). The retired five-metric rule (with the gripper's ``friction``: by default
     the one the set records, else 0.8) is scored as a classifier beside them, named for what
     it is; the fine model's two votes are counted on the held-out rows.
+
+    Every score is also given for the held-out single objects and scenes apart
+    (``by_domain``). ``train_on`` (``all``, ``single`` or ``scenes``) trains on the training
+    objects' rows of that domain only: ``single`` asks what an evaluator that never saw a
+    scene does among neighbours.
     """
+    if train_on not in TRAIN_DOMAINS:
+        raise ValueError(f"train_on is one of {', '.join(TRAIN_DOMAINS)}, not {train_on!r}")
     if friction is None:
         params = expert_metadata(table).get("params", {})
         friction = params.get("gripper", {}).get("friction", 0.8)
     objects = np.asarray(table.column("object_id").to_pylist(), dtype=object)
     test = hold_out_objects(objects, test_fraction, seed + 1)
-    train_table = table.filter(pa.array(~test))
+    scene_rows = np.array([s is not None for s in table.column("scene_id").to_pylist()])
+    trained_rows = ~test & {"all": True, "single": ~scene_rows, "scenes": scene_rows}[train_on]
+    train_table = table.filter(pa.array(trained_rows))
     test_table = table.filter(pa.array(test))
     evaluator = train_evaluator(train_table, group_costs, seed=seed, **train_params)
     X_train, X_test = expert_metrics(train_table), expert_metrics(test_table)
     y_train = train_table.column("label").to_numpy()
     y_test = test_table.column("label").to_numpy()
-    rows = {
-        "coarse": classification_scores(y_test, evaluator.coarse(X_test)),
-        "fine": classification_scores(y_test, evaluator.predict(X_test)),
+    thresholds_by_metric = {
+        name: best_roc_threshold(y_train, X_train[:, METRIC_NAMES.index(metric)])
+        for name, metric in (
+            ("epsilon_only", "epsilon_quality"),
+            ("sim_success_only", "sim_success"),
+        )
     }
-    for name, metric in (("epsilon_only", "epsilon_quality"), ("sim_success_only", "sim_success")):
-        column = METRIC_NAMES.index(metric)
-        threshold = best_roc_threshold(y_train, X_train[:, column])
-        scores = np.nan_to_num(X_test[:, column], nan=-np.inf)
-        rows[name] = {**classification_scores(y_test, scores >= threshold), "threshold": threshold}
-    test_metrics = {name: X_test[:, i] for i, name in enumerate(METRIC_NAMES)}
-    rows["retired_metric_rule"] = classification_scores(
-        y_test, retired_rule_labels(test_metrics, friction)
-    )
+    rows = _scored(evaluator, X_test, y_test, thresholds_by_metric, friction)
+    # Single objects and scenes apart: an evaluator good on one may be poor on the other.
+    in_scene = scene_rows[test]
+    by_domain = {
+        domain: _scored(evaluator, X_test[chosen], y_test[chosen], thresholds_by_metric, friction)
+        for domain, chosen in (("single", ~in_scene), ("scenes", in_scene))
+        if chosen.any()
+    }
     p_xgb, p_svm = evaluator.fine_.model_probabilities(X_test)
     thresholds = evaluator.thresholds
     return {
         "benchmark": "evaluator comparison",
         "labels": label_source(table),
         "paper_labels": PAPER_LABELS,
-        "train_objects": sorted(set(objects[~test])),
+        "train_on": train_on,
+        "train_objects": sorted(set(objects[trained_rows])),
         "test_objects": sorted(set(objects[test])),
         "paper_accuracy_percent": {
             "coarse": 94.1,
@@ -168,9 +182,37 @@ def compare_evaluators(
             "sim_success_only": 67.6,
         },
         "evaluators": rows,
+        "by_domain": by_domain,
         "fine_thresholds": thresholds,
         "fine_votes_held_out": vote_counts(
             y_test, p_xgb, p_svm, thresholds["xgb"], thresholds["svm"]
         ),
         "judge_agreement": judge_agreement(table),
     }
+
+
+def _scored(
+    evaluator: Evaluator,
+    X: np.ndarray,
+    y: np.ndarray,
+    thresholds_by_metric: dict[str, float],
+    friction: float,
+) -> dict[str, dict[str, float]]:
+    """Every compared evaluator's scores on the rows ``X``, ``y``: both stages, the fine
+    verdict at each operating point the evaluator offers, the single-metric evaluators at
+    their training thresholds and the retired rule."""
+    rows = {
+        "coarse": classification_scores(y, evaluator.coarse(X)),
+        "fine": classification_scores(y, evaluator.predict(X)),
+    }
+    for point in OPERATING_POINTS[1:]:
+        if point in (evaluator.fine_.operating_points_ or {}):
+            label = evaluator.decide(X, operating_point=point).label
+            rows[f"fine_at_{point}"] = classification_scores(y, label)
+    for name, metric in (("epsilon_only", "epsilon_quality"), ("sim_success_only", "sim_success")):
+        threshold = thresholds_by_metric[name]
+        scores = np.nan_to_num(X[:, METRIC_NAMES.index(metric)], nan=-np.inf)
+        rows[name] = {**classification_scores(y, scores >= threshold), "threshold": threshold}
+    metrics = {name: X[:, i] for i, name in enumerate(METRIC_NAMES)}
+    rows["retired_metric_rule"] = classification_scores(y, retired_rule_labels(metrics, friction))
+    return rows

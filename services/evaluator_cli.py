@@ -33,7 +33,9 @@ def register(commands) -> None:
     )
     reference.add_argument("--workers", type=int, default=None, help="local Ray CPUs")
     reference.add_argument("--address", default=None, help="existing Ray cluster")
-    add_job_options(reference, only=("limit", "grid_step", "angles", "seed"))
+    add_job_options(
+        reference, only=("limit", "grid_step", "angles", "seed", "scene_objects", "scenes")
+    )
     reference.add_argument("--cache-dir", default=None)
     reference.set_defaults(handler=_cmd_reference)
 
@@ -86,6 +88,12 @@ def register(commands) -> None:
     )
     report.add_argument("--test-fraction", type=float, default=0.3, help="objects held out")
     report.add_argument("--json", action="store_true", help="print JSON only")
+    report.add_argument(
+        "--train-on",
+        choices=("all", "single", "scenes"),
+        default="all",
+        help="train on the training objects' rows alone (single), in scenes, or both (all)",
+    )
     _training_options(report)
     report.set_defaults(handler=_cmd_report)
     show = actions.add_parser("show", help="print an evaluator's manifest (verified)")
@@ -246,7 +254,11 @@ def _cmd_report(args) -> int:
 
     table = read_expert_set(args.expert_set or default_reference_path())
     report = compare_evaluators(
-        table, test_fraction=args.test_fraction, seed=args.seed, **_training(args)
+        table,
+        test_fraction=args.test_fraction,
+        seed=args.seed,
+        train_on=args.train_on,
+        **_training(args),
     )
     if not args.json:
         paper = report["paper_accuracy_percent"]
@@ -262,6 +274,14 @@ def _cmd_report(args) -> int:
                 f"{name:20s} {100 * row['accuracy']:8.1f}% {100 * row['precision']:9.1f}% "
                 f"{100 * row['recall']:7.1f}% {cited}"
             )
+        if "scenes" in report["by_domain"]:  # single objects and scenes apart
+            for domain, rows in report["by_domain"].items():
+                print(f"-- {domain} ({rows['fine']['n']} held-out grasps)")
+                for name, row in rows.items():
+                    print(
+                        f"{name:20s} {100 * row['accuracy']:8.1f}% "
+                        f"{100 * row['precision']:9.1f}% {100 * row['recall']:7.1f}%"
+                    )
     print(json.dumps(report, indent=2) if args.json else "", end="\n" if args.json else "")
     return 0
 

@@ -1,5 +1,5 @@
-"""The automatic reference set of a corpus, built on Ray: one task per object (``gmd
-expert-set reference``)."""
+"""The automatic reference set of a corpus, built on Ray: one task per object, or per scene
+when the spec makes scenes (``gmd expert-set reference``)."""
 
 from __future__ import annotations
 
@@ -23,7 +23,8 @@ from gmd.services.raytasks import BoundedTasks, default_in_flight, init_ray
 from gmd.workers.corpus import CorpusEntry
 from gmd.workers.judge import JudgeParams
 from gmd.workers.params import JobParams
-from gmd.workers.reference import reference_object
+from gmd.workers.reference import reference_item
+from gmd.workers.scene_draws import job_items
 
 
 def build_reference(
@@ -37,20 +38,24 @@ def build_reference(
     on_object: Callable[[dict[str, Any]], None] | None = None,
     judge: JudgeParams = JudgeParams(),
 ) -> dict[str, Any]:
-    """Label a stratified pool of every object's grasps by the independent judge.
+    """Label a stratified pool of every object's grasps by the independent judge: each
+    corpus object alone, or, when ``params.spec`` makes scenes (``scene_objects``), each
+    object of each scene where it lies among its neighbours (``reference_scene``).
 
-    One Ray task per object, at most two per CPU in flight, collected with ``ray.wait``.
-    A failed object is reported and left out; the set is written once, atomically.
+    One Ray task per object (per scene), at most two per CPU in flight, collected with
+    ``ray.wait``. A failed object (scene) is reported and left out; the set is written
+    once, atomically.
     """
     init_ray(workers, address)
-    task = ray.remote(num_cpus=1, max_retries=LOST_WORKER_RETRIES)(reference_object)
+    task = ray.remote(num_cpus=1, max_retries=LOST_WORKER_RETRIES)(reference_item)
     params_ref = ray.put(params)
     tasks = BoundedTasks(
-        lambda entry: task.remote(entry, params_ref, pool_size, cache_dir, judge),
+        lambda item: task.remote(item, params_ref, pool_size, cache_dir, judge),
         default_in_flight(),
     )
-    for entry in entries:
-        tasks.put(entry)
+    items = job_items(entries, params.spec)
+    for item in items:
+        tasks.put(item)
     results = []
     for finished in tasks.finished():
         result = finished.value
@@ -63,7 +68,7 @@ def build_reference(
         results.append(result)
         if on_object:
             on_object(result)
-    order = {e.object_id: i for i, e in enumerate(entries)}
+    order = {item.object_id: i for i, item in enumerate(items)}
     results.sort(key=lambda r: order[r["object_id"]])
     good = [r for r in results if r["status"] == "ok" and len(r["columns"]["object_id"])]
     if not good:
@@ -84,6 +89,11 @@ def build_reference(
             "success_threshold": judge.success_threshold,
             "attempts": judge.attempts,
             "pool_size": pool_size,
+            **(
+                {"scene_objects": params.spec.scene_objects, "scenes": len(items)}
+                if params.spec.scene_range
+                else {}
+            ),
         },
         "judge": judge.to_dict(),
         "params": params.to_dict(),
@@ -94,6 +104,7 @@ def build_reference(
     return {
         "expert_set": str(Path(out).resolve()),
         "objects": len(entries),
+        **({"scenes": len(items)} if params.spec.scene_range else {}),
         "failed": [
             {"object_id": r["object_id"], "error": r["error"]}
             for r in results

@@ -229,20 +229,62 @@ def test_a_tampered_manifest_is_refused(trained, tmp_path):
         Evaluator.load(tmp_path)
 
 
+COMPARED = {
+    "coarse",
+    "fine",
+    "fine_at_precision",
+    "fine_at_training",
+    "epsilon_only",
+    "sim_success_only",
+    "retired_metric_rule",
+}
+
+
 def test_the_comparison_reports_all_four_evaluators_and_the_retired_rule():
     report = compare_evaluators(synthetic_expert_set(seed=1), load_group_costs(), seed=0)
     rows = report["evaluators"]
-    assert set(rows) == {
-        "coarse",
-        "fine",
-        "epsilon_only",
-        "sim_success_only",
-        "retired_metric_rule",
-    }
+    assert set(rows) == COMPARED
     assert not set(report["test_objects"]) & set(report["train_objects"])
     # Good grasps need more than success here, so the fine model beats success alone.
     assert rows["fine"]["accuracy"] > rows["sim_success_only"]["accuracy"]
     assert rows["coarse"]["recall"] >= 0.9
+
+
+def test_the_comparison_scores_single_objects_and_scenes_apart():
+    table = synthetic_expert_set(n_objects=8, seed=3)
+    # Every other row lies in a scene, where good grasps also need clearance.
+    n = table.num_rows
+    in_scene = np.arange(n) % 2 == 1
+    label = table.column("label").to_numpy().copy()
+    clearance = table.column("approach_clearance").to_numpy()
+    label[in_scene & (clearance < 0)] = 0
+    columns = {
+        name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names
+    }
+    columns.update(
+        label=label.astype(np.int8),
+        scene_id=[f"scene-{i % 3:05d}" if s else None for i, s in enumerate(in_scene)],
+        object_id=table.column("object_id").to_pylist(),
+        annotator=["test"] * n,
+        origin=["import"] * n,
+    )
+    report = compare_evaluators(expert_table(columns), load_group_costs(), seed=0)
+    single, scenes = report["by_domain"]["single"], report["by_domain"]["scenes"]
+    assert set(single) == set(scenes) == COMPARED
+    whole = report["evaluators"]
+    for name in COMPARED:
+        # The two domains split the held-out rows, and their accuracies average to the whole.
+        assert single[name]["n"] + scenes[name]["n"] == whole[name]["n"]
+        correct = single[name]["accuracy"] * single[name]["n"]
+        correct += scenes[name]["accuracy"] * scenes[name]["n"]
+        assert correct == pytest.approx(whole[name]["accuracy"] * whole[name]["n"])
+    assert single["fine"]["n"] == scenes["fine"]["n"]
+    # Trained on the single objects' rows alone: the same held-out rows are scored.
+    alone = compare_evaluators(expert_table(columns), load_group_costs(), seed=0, train_on="single")
+    assert alone["train_on"] == "single" and alone["test_objects"] == report["test_objects"]
+    assert alone["by_domain"]["scenes"]["fine"]["n"] == scenes["fine"]["n"]
+    with pytest.raises(ValueError, match="train_on is one of"):
+        compare_evaluators(expert_table(columns), load_group_costs(), train_on="bins")
 
 
 def test_expert_sets_import_from_csv_and_refuse_bad_labels(tmp_path):
@@ -294,13 +336,7 @@ def test_train_and_report_commands_on_an_expert_set(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["verified"] is True
     assert main(["evaluator", "report", str(path), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
-    assert set(report["evaluators"]) == {
-        "coarse",
-        "fine",
-        "epsilon_only",
-        "sim_success_only",
-        "retired_metric_rule",
-    }
+    assert set(report["evaluators"]) == COMPARED
     # It says whose labels it scores against, and that the paper's were human experts'.
     assert report["labels"]["rows_by_origin"] == {"import": 480}
     assert "human" in report["paper_labels"]

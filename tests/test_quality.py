@@ -501,3 +501,38 @@ def test_floor_grasps_land_on_the_object(write_box, private_cache):
     assert len({round(g["angle"], 6) for g in picked}) == 50
     with pytest.raises(ValueError, match="unknown floor"):
         floor_grasps(view, rng, 0.1, "anywhere")
+
+
+@pytest.mark.bench
+def test_bench_quality_scenes_quick_clears_the_same_scenes_with_both_detectors_and_the_floors(
+    ray_session, private_cache, tmp_path, capsys
+):
+    out = tmp_path / "report"
+    code = main(["bench", "quality", "--scenes", "--quick", "--out", str(out)])
+    printed = capsys.readouterr().out
+    assert code == 0
+    for name in ("scenes vs single", "centroid", "random_pixel", "goal "):
+        assert name in printed
+    report = json.loads((out / "quality-scenes.json").read_text())
+    # Both datasets annotated: the single objects, and the scenes (two objects each).
+    single, scenes = report["annotation"]["single"], report["annotation"]["scenes"]
+    assert single["object_rows"] == 3 and scenes["object_rows"] == 3 * 2
+    assert single["positive_rows"] > 0 and scenes["positive_rows"] > 0
+    rows = report["runs"][0]["scenes"]
+    assert len(rows) == report["clearing"]["scenes"] == 2
+    for row in rows:
+        assert row["objects"] == 2
+        for name in ("scenes", "single", "centroid", "random_pixel"):
+            # One attempt per object at most, and never more cleared than attempted.
+            tried = row[name]
+            assert 1 <= tried["attempts"] <= 2 and tried["cleared"] <= tried["attempts"]
+            assert len(tried["outcomes"]) == tried["attempts"]
+            assert tried["outcomes"].count("held") == tried["cleared"]
+    rates = report["clearing"]["rates"]
+    assert sum(r["attempts"] for r in rates.values()) == sum(
+        len(row[n]["outcomes"]) for row in rows for n in rates
+    )
+    assert set(report["goals"]) == {
+        "scene-trained clears more objects per attempt than single-trained (p < 0.05)",
+        "scene-trained beats the centroid floor by 10 points",
+    }

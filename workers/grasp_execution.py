@@ -262,6 +262,42 @@ def back_project_grasp(
     return center, phi, width
 
 
+def image_grasp_to_world(
+    depth: np.ndarray,
+    intrinsics: np.ndarray,
+    extrinsics: np.ndarray,
+    u: float,
+    v: float,
+    angle: float,
+    width_px: float,
+    params: JobParams,
+    jaw_px: float | None = None,
+) -> tuple[np.ndarray, float, float, float]:
+    """The world grasp for an image-space grasp predicted in a depth image, by the rules
+    ``GraspTester.execute`` states (the grasp plane below the highest surface seen in the
+    rectangle, as the sampler places it).
+
+    Returns
+    -------
+    center : (3,) float64, metres, world frame, on the grasp plane
+    phi : float, radians in [-pi/2, pi/2), the world axis
+    width : float, metres, the predicted opening on the plane
+    top : float, metres, the highest surface seen inside the rectangle (0: none)
+    """
+    gripper = params.gripper
+    center_uv = np.array([[u, v]], np.float64)
+    if jaw_px is None:
+        on_table = pixels_to_plane(center_uv, 0.0, intrinsics, extrinsics)
+        table_depth = project_points(on_table, intrinsics, extrinsics)[1][0]
+        jaw_px = gripper.finger_width * intrinsics[0, 0] / table_depth
+    rows, cols = rectangle_pixels(depth.shape, u, v, angle, width_px, jaw_px)
+    seen = surface_points(depth, rows, cols, intrinsics, extrinsics)
+    top = float(max(0.0, seen[:, 2].max())) if len(seen) else 0.0
+    height = grasp_height(top, params.sampling, gripper)
+    center, phi, width = back_project_grasp(u, v, angle, width_px, height, intrinsics, extrinsics)
+    return center, phi, width, top
+
+
 class GraspTester:
     """Executes predicted image-space grasps on one object, prepared as a job prepares it.
 
@@ -342,29 +378,10 @@ class GraspTester:
         width_px: float,
         jaw_px: float | None = None,
     ) -> tuple[np.ndarray, float, float, float]:
-        """The world grasp ``execute`` runs for an image-space grasp (its rules there).
-
-        Returns
-        -------
-        center : (3,) float64, metres, world frame, on the grasp plane
-        phi : float, radians in [-pi/2, pi/2), the world axis
-        width : float, metres, the predicted opening on the plane
-        top : float, metres, the highest surface seen inside the rectangle (0: none)
-        """
-        gripper, depth = self.params.gripper, view.depth
-        center_uv = np.array([[u, v]], np.float64)
-        if jaw_px is None:
-            on_table = pixels_to_plane(center_uv, 0.0, view.intrinsics, view.extrinsics)
-            table_depth = project_points(on_table, view.intrinsics, view.extrinsics)[1][0]
-            jaw_px = gripper.finger_width * view.intrinsics[0, 0] / table_depth
-        rows, cols = rectangle_pixels(depth.shape, u, v, angle, width_px, jaw_px)
-        seen = surface_points(depth, rows, cols, view.intrinsics, view.extrinsics)
-        top = float(max(0.0, seen[:, 2].max())) if len(seen) else 0.0
-        height = grasp_height(top, self.params.sampling, gripper)
-        center, phi, width = back_project_grasp(
-            u, v, angle, width_px, height, view.intrinsics, view.extrinsics
+        """The world grasp ``execute`` runs for an image-space grasp (``image_grasp_to_world``)."""
+        return image_grasp_to_world(
+            view.depth, view.intrinsics, view.extrinsics, u, v, angle, width_px, self.params, jaw_px
         )
-        return center, phi, width, top
 
     def execute(
         self,

@@ -59,6 +59,9 @@ class Judge:
     neighbours : in a scene, each other object as prepared (resting alone at the table
         centre) and the transform to where it lies; their decompositions are made once, as
         prepared, and moved
+    transform : where ``obj``, given as prepared, lies (none: ``obj`` lies as given); its
+        decomposition too is then made as prepared and moved, so one cached decomposition
+        serves every scene the object is in
     """
 
     def __init__(
@@ -68,15 +71,17 @@ class Judge:
         params: JudgeParams = JudgeParams(),
         cache_dir: Path | None = None,
         neighbours: list[tuple[JudgeObject, np.ndarray]] = (),
+        transform: np.ndarray | None = None,
     ):
         import mujoco
 
         self._mj = mujoco
-        self.obj, self.gripper, self.params = obj, gripper, params
         self.parts = convex_parts(obj, params, cache_dir)
+        if transform is not None:
+            obj, self.parts = obj.moved(transform), _moved_parts(self.parts, transform)
+        self.obj, self.gripper, self.params = obj, gripper, params
         placed = [
-            ([p @ t[:3, :3].T + t[:3, 3] for p in convex_parts(o, params, cache_dir)], o.moved(t))
-            for o, t in neighbours
+            (_moved_parts(convex_parts(o, params, cache_dir), t), o.moved(t)) for o, t in neighbours
         ]
         mjcf = judge_mjcf(self.parts, obj, gripper, params, placed)
         self.model = mujoco.MjModel.from_xml_string(mjcf)
@@ -312,6 +317,10 @@ class Judge:
         return outcomes["held"] / attempts, outcomes
 
 
+def _moved_parts(parts: list[np.ndarray], transform: np.ndarray) -> list[np.ndarray]:
+    return [p @ transform[:3, :3].T + transform[:3, 3] for p in parts]
+
+
 def judge_grasps(
     obj: JudgeObject,
     grasps: np.ndarray,
@@ -320,9 +329,10 @@ def judge_grasps(
     rng: np.random.Generator | None = None,
     cache_dir: Path | None = None,
     neighbours: list[tuple[JudgeObject, np.ndarray]] = (),
+    transform: np.ndarray | None = None,
 ) -> tuple[np.ndarray, Counter]:
-    """Success rates of ``grasps`` on one object (in a scene, among ``neighbours``, as
-    ``Judge`` takes them).
+    """Success rates of ``grasps`` on one object (in a scene, where ``transform`` puts it
+    among ``neighbours``, as ``Judge`` takes them).
 
     Parameters
     ----------
@@ -333,7 +343,7 @@ def judge_grasps(
     rates : (n,) float64 in [0, 1], the share of ``params.attempts`` noisy attempts that held
     outcomes : Counter of every attempt's outcome (OUTCOMES)
     """
-    judge = Judge(obj, gripper, params, cache_dir, neighbours)
+    judge = Judge(obj, gripper, params, cache_dir, neighbours, transform)
     rng = np.random.default_rng(0) if rng is None else rng
     rates = np.zeros(len(grasps))
     total: Counter = Counter()

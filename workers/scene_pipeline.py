@@ -112,9 +112,16 @@ def _failed(draw: SceneDraw, reason: str, culprit: CorpusEntry | None = None) ->
     return SceneResult(draw, records)
 
 
-def _prepare_all(
+def prepare_scene(
     draw: SceneDraw, params: JobParams, cache_dir: Path | None, times: StageTimes
 ) -> list[PreparedEntry]:
+    """Every object of the draw prepared (sandboxed, cached), in its order.
+
+    Raises
+    ------
+    _ObjectFailed
+        naming the object whose mesh was rejected, and why
+    """
     ready = []
     with times.stage("prepare"):
         for entry in draw.entries:
@@ -140,7 +147,7 @@ def _annotate_scene(
     draw: SceneDraw, params: JobParams, cache_dir: Path | None, decider: Decider
 ) -> SceneResult:
     times = StageTimes()
-    ready = _prepare_all(draw, params, cache_dir, times)
+    ready = prepare_scene(draw, params, cache_dir, times)
     sid, seed = draw.object_id, params.spec.seed
     with times.stage("settle"):
         scene = settle_scene(

@@ -146,6 +146,33 @@ def settle_scene(
     return Scene(scene_id(index), seed, ids, transforms, speeds < layout.rest_speed)
 
 
+def resettle(
+    prepared: list[PreparedObject],
+    transforms: np.ndarray,
+    gripper: GripperSpec,
+    layout: SceneLayout = SceneLayout(),
+) -> tuple[np.ndarray, np.ndarray]:
+    """Where objects lying at ``transforms`` (as ``Scene.transforms``) come to rest once
+    the world changed under them (an object taken away): they settle together from there.
+
+    Returns
+    -------
+    transforms : (n, 4, 4) float64, as ``Scene.transforms``
+    resting : (n,) bool
+    """
+    bodies = [
+        (item.collision_path, item.mass, transform @ item.body_pose)
+        for item, transform in zip(prepared, transforms, strict=True)
+    ]
+    rest, speeds = world_for(gripper).settle_together(
+        bodies, layout.settle_seconds, layout.rest_speed, layout.max_settle_seconds
+    )
+    settled = [
+        pose @ np.linalg.inv(item.body_pose) for pose, item in zip(rest, prepared, strict=True)
+    ]
+    return np.stack(settled).reshape(-1, 4, 4), speeds < layout.rest_speed
+
+
 @dataclass(frozen=True)
 class SceneImages:
     """A scene's depth images, instance masks and cameras.
