@@ -53,12 +53,18 @@ class ClearTableParams:
         training object twice on average)
     test_scenes : test scenes per seed, drawn from the test objects
     attempts_per_object : a scene ends after this many attempts per object it held
+    on_objects : a detector's best grasp is taken among the pixels the depth shows above
+        the table (a table-plane segmentation, as picking systems crop their workspace),
+        not over the whole image. Set after the first full run, where it was off: half the
+        scene-trained detector's grasps landed on bare table, many in an image corner
+        (BENCHMARKS.md). The floors pick on those pixels regardless
     """
 
     scene_objects: str = "3:5"
     train_scenes: int = 0
     test_scenes: int = 30
     attempts_per_object: int = 2
+    on_objects: bool = True
 
     @classmethod
     def quick(cls) -> ClearTableParams:
@@ -126,8 +132,10 @@ def clear_scene(
     jaw_px: float,
     seed: int,
     attempts_per_object: int,
+    on_objects: bool = True,
 ) -> dict[str, Any]:
-    """One test scene cleared by each model (``models``: name -> network) and each floor.
+    """One test scene cleared by each model (``models``: name -> network) and each floor
+    (``on_objects``: as ``ClearTableParams``).
 
     Returns
     -------
@@ -142,7 +150,9 @@ def clear_scene(
         "objects": len(prepared),
         "object_ids": list(scene.object_ids),
     }
-    pickers = {name: _network_picker(model, net, jaw_px) for name, model in models.items()}
+    pickers = {
+        name: _network_picker(model, net, jaw_px, on_objects) for name, model in models.items()
+    }
     pickers.update({kind: _floor_picker(kind, job) for kind in CLUTTER_FLOORS})
     for name, picker in pickers.items():
         # The same generator for every name: the same first viewpoint and noise draws.
@@ -199,14 +209,15 @@ def clear_until_empty(
     }
 
 
-def _network_picker(model, net: NetParams, jaw_px: float):
+def _network_picker(model, net: NetParams, jaw_px: float, on_objects: bool):
     # The network needs PyTorch, an optional extra: imported where it is used.
     from gmd.benchmarks.grasp_net import network_input, predict_maps, top_grasps
 
     def pick(depth, intrinsics, extrinsics, rng) -> tuple[float, float, float, float]:
         # Fully convolutional: the whole image, whatever crop it learnt from.
         maps = predict_maps(model, network_input(depth, net)[None])[0]
-        found = top_grasps(maps, net, jaw_px, 1)
+        allowed = object_mask(depth, intrinsics, extrinsics) if on_objects else None
+        found = top_grasps(maps, net, jaw_px, 1, allowed=allowed)
         (u, v), angle, width = found.center[0], found.angle[0], found.width[0]
         return float(u), float(v), float(angle), float(width)
 

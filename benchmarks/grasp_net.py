@@ -232,6 +232,7 @@ def top_grasps(
     k: int = 1,
     blur: float = 1.0,
     min_distance: float = 6.0,
+    allowed: np.ndarray | None = None,
 ) -> PlanarGrasps:
     """The ``k`` best distinct grasps of one image's predicted maps, best first.
 
@@ -239,6 +240,7 @@ def top_grasps(
     300 px images); its maximum is the first centre, as GR-ConvNet picks it, and each next
     one is the maximum outside ``min_distance`` px of those already taken. The angle is half
     the angle of the (cos, sin) pair at a centre and the width is read back in pixels.
+    ``allowed`` ((h, w) bool), when given and not empty, limits the centres to its pixels.
 
     Returns
     -------
@@ -246,6 +248,8 @@ def top_grasps(
     """
     quality = gaussian_filter(maps[0], blur)
     free = np.ones(quality.shape, bool)
+    if allowed is not None and allowed.any():
+        free &= allowed
     rows, cols = np.indices(quality.shape)
     u, v, angle, width, score = [], [], [], [], []
     for _ in range(k):

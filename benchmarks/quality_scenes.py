@@ -130,6 +130,7 @@ def bench_quality_scenes(
                 jaw_px,
                 TEST_SEED + seed,
                 clear.attempts_per_object,
+                clear.on_objects,
             )
             for draw in draws
         ]

@@ -28,6 +28,13 @@ def add_scene_options(parser) -> None:
         help="with --scenes: training scenes (default: each training object in two)",
     )
 
+    parser.add_argument(
+        "--anywhere",
+        action="store_true",
+        help="with --scenes: take a detector's best grasp over the whole image, not only "
+        "on the pixels above the table (the first run's protocol)",
+    )
+
 
 def run_scenes(args, params, cache_dir: str, result) -> int:
     """The clutter experiment with the quality experiment's ``params``; its table to
@@ -43,7 +50,7 @@ def run_scenes(args, params, cache_dir: str, result) -> int:
         for name in ("scene_objects", "test_scenes", "train_scenes")
         if getattr(args, name) is not None
     }
-    clear = dataclasses.replace(clear, **changes)
+    clear = dataclasses.replace(clear, **changes, on_objects=not args.anywhere)
 
     def log(message: str) -> None:
         print(f"[quality --scenes] {message}", file=sys.stderr, flush=True)

@@ -51,6 +51,9 @@ class ScenesParams:
     judged : positives the judge attempts per scene, and per single object
     evaluator : the evaluator both jobs label with (``--evaluator``: a directory, a
         registered name, ``default``)
+    without_neighbours : also judge each judged scene positive with its neighbours taken
+        away, the object where it lay (``--without-neighbours``): whether the neighbours
+        are what fails it
     """
 
     corpus: str = "realistic:24:5"
@@ -67,6 +70,7 @@ class ScenesParams:
     judge: JudgeParams = field(default_factory=JudgeParams)
     seed: int = 0
     evaluator: str = "default"
+    without_neighbours: bool = False
 
     @classmethod
     def quick(cls) -> ScenesParams:
@@ -163,7 +167,7 @@ def _measure(
     grasps = [g for g in dataset.grasps().to_pylist() if g["label"] == 1]
     positives = {_key(g): g for g in grasps}  # distinct grasps (a grasp repeats per view)
     scenes = sorted({r["scene_id"] for r in labelled}, key=str)
-    rates, meets, outcomes = [], 0, Counter()
+    rates, meets, outcomes, alone = [], 0, Counter(), []
     for scene in scenes:  # None: the single objects, each alone
         members = [r for r in rows if r["scene_id"] == scene and r["status"] == "ok"]
         chosen = _sample([g for g in positives.values() if g["scene_id"] == scene], params)
@@ -179,12 +183,23 @@ def _measure(
                 rate, seen = judge.success_rate(pose, rng)
                 rates.append(rate)
                 outcomes.update(seen)
+                if scene and params.without_neighbours:
+                    bare = _judge(target, [], prepared, job, params, cache)
+                    alone.append(bare.success_rate(pose, rng)[0])
                 meets += any(
                     in_approach(surfaces[row["object_id"]], grasp, job.gripper).any()
                     for row in others
                 )
     accepted = int(judge_labels(np.array(rates), params.judge).sum()) if rates else 0
+    extra = {}
+    if alone:
+        extra["judge_accepts_without_neighbours"] = float(
+            judge_labels(np.array(alone), params.judge).mean()
+        )
+        extra["judge_success_rate_mean"] = float(np.mean(rates))
+        extra["judge_success_rate_mean_without_neighbours"] = float(np.mean(alone))
     return {
+        **extra,
         "wall_seconds": wall,
         "rows": len(rows),
         "labelled_objects": len(labelled),

@@ -23,6 +23,12 @@ def add_parser(kinds) -> None:
     parser.add_argument(
         "--operating-point", help="the jobs' fine verdict: votes, precision, training (default)"
     )
+    parser.add_argument(
+        "--without-neighbours",
+        action="store_true",
+        default=None,
+        help="also judge each scene positive with its neighbours taken away",
+    )
     parser.add_argument("--workers", type=int, help="CPUs of the local Ray (default all)")
     parser.add_argument("--cache-dir", help="preparation and decomposition cache")
     parser.add_argument("--quick", action="store_true", help="six objects, two scenes (CI)")
@@ -37,7 +43,15 @@ def run_command(args) -> int:
     params = ScenesParams.quick() if args.quick else ScenesParams()
     changes = {
         name: getattr(args, name)
-        for name in ("corpus", "scene_objects", "scenes", "judged", "evaluator", "operating_point")
+        for name in (
+            "corpus",
+            "scene_objects",
+            "scenes",
+            "judged",
+            "evaluator",
+            "operating_point",
+            "without_neighbours",
+        )
         if getattr(args, name) is not None
     }
     params = dataclasses.replace(params, **changes)

@@ -1,10 +1,12 @@
 """The evaluators a job may name, resolved in one place.
 
-``default`` is the shipped evaluator and ``provisional`` the rule used without one (force
-closure and the nominal trial). Any other name is an evaluator an operator installed into a
-registry folder (``<data root>/evaluators``, ``gmd evaluator install``); without a
-registry (a person's own ``gmd run``) it may also be an evaluator directory. Whatever a
-name resolves to decides with the same ``decide``, so no caller asks which it has.
+``default`` is the shipped evaluator, ``with-scenes`` the one shipped beside it (trained on
+the reference set of single objects and the one of scenes), and ``provisional`` the rule
+used without one (force closure and the nominal trial). Any other name is an evaluator an
+operator installed into a registry folder (``<data root>/evaluators``, ``gmd evaluator
+install``); without a registry (a person's own ``gmd run``) it may also be an evaluator
+directory. Whatever a name resolves to decides with the same ``decide``, so no caller asks
+which it has.
 """
 
 from __future__ import annotations
@@ -23,7 +25,9 @@ from gmd.evaluator.provisional import ProvisionalRule
 
 # What an installed evaluator may be called: a name, never a path.
 EVALUATOR_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
-RESERVED_NAMES = (DEFAULT_EVALUATOR, PROVISIONAL)
+# The evaluators shipped in this package, by name: their folders beside this module.
+SHIPPED_EVALUATORS = {DEFAULT_EVALUATOR: "default", "with-scenes": "with-scenes"}
+RESERVED_NAMES = (*SHIPPED_EVALUATORS, PROVISIONAL)
 
 
 @runtime_checkable
@@ -52,6 +56,8 @@ def evaluator_path(name: str, registry: Path | None = None) -> Path:
     """
     if name == DEFAULT_EVALUATOR:
         return default_evaluator_path()
+    if name in SHIPPED_EVALUATORS:
+        return default_evaluator_path().with_name(SHIPPED_EVALUATORS[name])
     if registry is not None and EVALUATOR_NAME.fullmatch(name):
         return Path(registry) / name
     return Path(name)
@@ -76,9 +82,10 @@ def load_evaluator(name: str, registry: Path | None = None, friction: float = 0.
     if name == PROVISIONAL:
         return ProvisionalRule(friction)
     path = evaluator_path(name, registry)
-    if registry is not None and name != DEFAULT_EVALUATOR and not path.is_dir():
+    if registry is not None and name not in SHIPPED_EVALUATORS and not path.is_dir():
+        shipped = ", ".join(repr(n) for n in SHIPPED_EVALUATORS)
         raise LookupError(
-            f"no evaluator named {name!r}: jobs name 'default', 'provisional' or one the "
+            f"no evaluator named {name!r}: jobs name {shipped}, 'provisional' or one the "
             "operator installed (gmd evaluator install)"
         )
     return Evaluator.load(path)
@@ -107,7 +114,7 @@ def check_installable(name: str) -> None:
     if not EVALUATOR_NAME.fullmatch(name) or name in RESERVED_NAMES:
         raise ValueError(
             f"{name!r} cannot name an evaluator: use letters, digits, '.', '_' and '-' "
-            f"(up to 64), and neither {DEFAULT_EVALUATOR!r} nor {PROVISIONAL!r}"
+            f"(up to 64), and none of {', '.join(repr(n) for n in RESERVED_NAMES)}"
         )
 
 

@@ -1,5 +1,6 @@
 """`gmd bench pipeline`: the cost of a job, stage by stage, and its projection."""
 
+import dataclasses
 import json
 import tempfile
 from pathlib import Path
@@ -282,7 +283,7 @@ def test_an_object_the_fill_in_benchmark_cannot_prepare_fails_alone(tmp_path):
 def test_the_scenes_benchmark_labels_the_same_objects_alone_and_in_scenes_and_judges(tmp_path):
     from gmd.benchmarks.scenes import ScenesParams, bench_scenes
 
-    params = ScenesParams.quick()
+    params = dataclasses.replace(ScenesParams.quick(), without_neighbours=True)
     report = bench_scenes(params, tmp_path, 1, str(tmp_path / "cache"))
     single, scenes = report["single"], report["scenes"]
     assert report["objects"] == single["rows"] == 6 and single["failed"] == 0
@@ -299,3 +300,8 @@ def test_the_scenes_benchmark_labels_the_same_objects_alone_and_in_scenes_and_ju
         scenes["cpu_per_labelled_object"] / single["cpu_per_labelled_object"]
     )
     assert len(report["goals"]) == 3
+    # Each judged scene positive is judged again with its neighbours taken away.
+    assert ("judge_accepts_without_neighbours" in scenes) == (scenes["judged"] > 0)
+    assert "judge_accepts_without_neighbours" not in single
+    if scenes["judged"]:
+        assert 0 <= scenes["judge_success_rate_mean_without_neighbours"] <= 1

@@ -136,9 +136,14 @@ def test_every_name_resolves_in_the_registry_to_a_decider_with_one_signature(tmp
     assert evaluator_path("../x", registry) == Path("../x")
     with pytest.raises(LookupError, match="no evaluator named 'mine'"):
         load_evaluator("mine", registry)
-    for name in ("default", "provisional", "../x", ""):
+    for name in ("default", "with-scenes", "provisional", "../x", ""):
         with pytest.raises(ValueError, match="cannot name an evaluator"):
             check_installable(name)
+    # The evaluator shipped beside the default, trained with the scenes' reference set too.
+    with_scenes = load_evaluator("with-scenes", registry)
+    assert isinstance(with_scenes, Evaluator)
+    assert with_scenes.content_hash_ != default.content_hash_
+    assert with_scenes.report_["rows"] > default.report_["rows"]
 
 
 def test_an_object_record_is_a_row_of_the_objects_table():

@@ -98,6 +98,14 @@ def test_the_best_distinct_grasps_are_apart_and_best_first():
     assert list(found.quality) == sorted(found.quality, reverse=True)
     gaps = [np.hypot(*(a - b)) for i, a in enumerate(found.center) for b in found.center[:i]]
     assert min(gaps) > 6.0
+    # Limited to the allowed pixels, the weaker grasp comes first; an empty mask limits nothing.
+    allowed = np.zeros(maps.shape[1:], bool)
+    allowed[:20, :20] = True
+    limited = top_grasps(maps, NET, jaw_px=4.0, k=2, allowed=allowed)
+    assert np.hypot(*(limited.center[0] - [10.0, 10.0])) <= 1.0
+    assert np.all(limited.center < 20)
+    unlimited = top_grasps(maps, NET, jaw_px=4.0, k=1, allowed=np.zeros_like(allowed))
+    assert np.hypot(*(unlimited.center[0] - [30.0, 28.0])) <= 1.0
 
 
 def test_the_loss_ignores_angles_where_no_positive_painted_and_weighs_unlabelled_pixels_less():

@@ -78,9 +78,10 @@ class JobSpec(BaseModel):
     )
     evaluator: EvaluatorRef = Field(
         default=DEFAULT_EVALUATOR,
-        description="'default' (the shipped evaluator), 'provisional' (force closure and "
-        "the nominal trial, no evaluator), or an installed evaluator's name; on one's own "
-        "machine also an evaluator directory",
+        description="'default' (the shipped evaluator), 'with-scenes' (shipped, trained with "
+        "the scenes' reference set too), 'provisional' (force closure and the nominal trial, "
+        "no evaluator), or an installed evaluator's name; on one's own machine also an "
+        "evaluator directory",
     )
     # At the paper's density about 24 fill-ins fit 10 CPU-seconds an object (`gmd bench
     # pipeline`, BENCHMARKS.md issue 19).
