@@ -167,7 +167,7 @@ def _measure(
     grasps = [g for g in dataset.grasps().to_pylist() if g["label"] == 1]
     positives = {_key(g): g for g in grasps}  # distinct grasps (a grasp repeats per view)
     scenes = sorted({r["scene_id"] for r in labelled}, key=str)
-    rates, meets, outcomes, alone = [], 0, Counter(), []
+    rates, meets, outcomes, alone, shifts = [], 0, Counter(), [], []
     for scene in scenes:  # None: the single objects, each alone
         members = [r for r in rows if r["scene_id"] == scene and r["status"] == "ok"]
         chosen = _sample([g for g in positives.values() if g["scene_id"] == scene], params)
@@ -177,6 +177,7 @@ def _measure(
             target = next(r for r in members if r["object_id"] == object_id)
             others = [r for r in members if r is not target] if scene else []
             judge = _judge(target, others, prepared, job, params, cache)
+            shifts.append(judge.settle_shift)
             for grasp in (g for g in chosen if g["object_id"] == object_id):
                 rng = object_rng(params.seed, f"bench-scenes-judge:{_key(grasp)}")
                 pose = (grasp["x"], grasp["y"], grasp["z"], grasp["phi"])
@@ -217,6 +218,13 @@ def _measure(
         "approach_meets_neighbour": meets,
         # Every attempt's outcome: where the judged positives fail (OUTCOMES).
         "judge_outcomes": dict(sorted(outcomes.items())),
+        # How far each judged object moved while the judge's world settled, before any
+        # attempt: where MuJoCo does not hold the pose PyBullet settled.
+        "judge_settle_shift_mm": {
+            "objects": len(shifts),
+            "median": float(np.median(shifts) * 1000) if shifts else float("nan"),
+            "over_5_mm": int(np.sum(np.asarray(shifts) > 0.005)),
+        },
     }
 
 

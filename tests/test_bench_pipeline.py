@@ -305,3 +305,6 @@ def test_the_scenes_benchmark_labels_the_same_objects_alone_and_in_scenes_and_ju
     assert "judge_accepts_without_neighbours" not in single
     if scenes["judged"]:
         assert 0 <= scenes["judge_success_rate_mean_without_neighbours"] <= 1
+    # Alone, an object the judge is given rests where it was put.
+    shift = single["judge_settle_shift_mm"]
+    assert shift["objects"] > 0 and shift["median"] < 2.0

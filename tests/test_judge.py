@@ -156,6 +156,16 @@ def test_in_a_scene_a_neighbour_in_the_way_or_dragged_along_fails_the_attempt():
     assert judge.success_rate(grasp, np.random.default_rng(2), 6)[1] == Counter(neighbour=6)
 
 
+def test_the_judge_says_how_far_its_world_moved_the_object_before_any_attempt():
+    box = resting_box((0.03, 0.04, 0.05), 0.1)
+    assert Judge(box, GripperSpec()).settle_shift < 0.001  # resting: it stays
+    # Given 2 cm above the table (where it lies in the target's transform), it falls.
+    raised = _beside(0.0)
+    raised[2, 3] = 0.02
+    fallen = Judge(box, GripperSpec(), transform=raised).settle_shift
+    assert 0.015 < fallen < 0.025
+
+
 def test_the_judge_loads_nothing_of_the_metrics_or_pybullet():
     code = (
         "import sys, gmd.workers.judge, gmd.workers.judge_attempts; import mujoco;"

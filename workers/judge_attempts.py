@@ -112,6 +112,10 @@ class Judge:
         # The approach starts above everything: the object and every neighbour.
         self.top = max(float(o.vertices[:, 2].max()) for o in [obj, *(o for _, o in placed)])
         self._rest = self._settle()
+        # How far the object's centre of mass moved while the world settled: ~0 alone; in a
+        # scene the poses PyBullet settled need not rest in MuJoCo, and the grasp then
+        # meets an object that moved.
+        self.settle_shift = float(np.linalg.norm(self.data.xipos[self._object] - obj.com))
 
     # -- state ----------------------------------------------------------------------------
 
