@@ -3,8 +3,9 @@
 As GR-ConvNet's clutter protocol, in the judge's domain. Each test scene is dropped and
 settled as a job's scenes are (PyBullet, ``settle_scene``); then, attempt after attempt:
 - one depth image from a random viewpoint of the job's cameras (``render_scene``);
-- the detector's best grasp in the whole image (a floor's grasp, ``clutter_floor``), taken
-  to the world by the rules ``GraspTester.execute`` states (``image_grasp_to_world``);
+- the detector's best grasp among the pixels above the table (``on_objects``; a floor's
+  grasp, ``clutter_floor``), taken to the world by the rules ``GraspTester.execute``
+  states (``image_grasp_to_world``);
 - its target is the object covering most of the grasp rectangle (instance mask); a grasp
   whose rectangle shows no object is a failed attempt (``empty``);
 - the MuJoCo judge attempts it once, with execution noise, on that object among all the
@@ -29,6 +30,7 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
+from gmd.benchmarks.quality_domains import opening_pixels
 from gmd.benchmarks.quality_params import NetParams
 from gmd.schema.export import object_mask
 from gmd.workers.grasp_execution import image_grasp_to_world, rectangle_pixels
@@ -95,9 +97,8 @@ def clutter_floor(
     mask = object_mask(depth, intrinsics, extrinsics)
     h, w = depth.shape
     angle = float(rng.uniform(-np.pi / 2, np.pi / 2))
+    width_px = opening_pixels(depth, mask, intrinsics, max_opening)
     if not mask.any():
-        seen = depth[depth > 0]
-        width_px = max_opening * intrinsics[0, 0] / float(np.median(seen)) if len(seen) else 1.0
         return (w - 1) / 2, (h - 1) / 2, angle, width_px
     if kind == "centroid":
         patches, count = ndimage.label(mask)
@@ -107,7 +108,6 @@ def clutter_floor(
     else:
         pixels = np.argwhere(mask)
         v, u = pixels[rng.integers(len(pixels))]
-    width_px = max_opening * intrinsics[0, 0] / float(np.median(depth[mask]))
     return float(u), float(v), angle, width_px
 
 
@@ -177,6 +177,9 @@ def clear_until_empty(
     remaining = list(range(len(prepared)))
     camera = dataclasses.replace(job.camera, n_views=1)
     outcomes: list[str] = []
+    # A judge per target while the scene stands: every attempt starts from the same rest,
+    # so one built before an earlier failure judges as a new one would.
+    judges: dict[int, Judge] = {}
     while remaining and len(outcomes) < per_object * len(prepared):
         meshes = [prepared[i].mesh.copy().apply_transform(transforms[i]) for i in remaining]
         images = render_scene(meshes, rng, camera)
@@ -193,11 +196,13 @@ def clear_until_empty(
             outcomes.append("empty")
             continue
         k = remaining[under]
-        others = [(judged[j], transforms[j]) for j in remaining if j != k]
-        judge = Judge(judged[k], gripper, judge_params, cache, others, transforms[k])
-        outcome = judge.attempt(np.array([*center, phi]), noise)
+        if k not in judges:
+            others = [(judged[j], transforms[j]) for j in remaining if j != k]
+            judges[k] = Judge(judged[k], gripper, judge_params, cache, others, transforms[k])
+        outcome = judges[k].attempt(np.array([*center, phi]), noise)
         outcomes.append(outcome)
         if outcome == "held":
+            judges.clear()
             remaining.remove(k)
             if remaining:
                 left = [prepared[j] for j in remaining]

@@ -52,8 +52,7 @@ def floor_grasps(
     pixels = np.argwhere(mask)
     if kind not in FLOORS:
         raise ValueError(f"unknown floor {kind!r}; known: {', '.join(FLOORS)}")
-    seen = view.depth[mask] if mask.any() else view.depth[view.depth > 0]
-    width_px = max_opening * view.intrinsics[0, 0] / float(np.median(seen))
+    width_px = opening_pixels(view.depth, mask, view.intrinsics, max_opening)
     grasps = []
     for _ in range(k):
         if not len(pixels):
@@ -65,6 +64,15 @@ def floor_grasps(
         angle = rng.uniform(-np.pi / 2, np.pi / 2)
         grasps.append({"u": float(u), "v": float(v), "angle": angle, "width_px": width_px})
     return grasps
+
+
+def opening_pixels(
+    depth: np.ndarray, mask: np.ndarray, intrinsics: np.ndarray, max_opening: float
+) -> float:
+    """The gripper's full opening in pixels at the median depth of the ``mask``ed pixels
+    (of every pixel that hit something where the mask is empty; 1 where none did)."""
+    seen = depth[mask] if mask.any() else depth[depth > 0]
+    return max_opening * intrinsics[0, 0] / float(np.median(seen)) if len(seen) else 1.0
 
 
 def simulated_attempts(

@@ -34,8 +34,8 @@ from gmd.benchmarks.quality import check_generated_seeds
 from gmd.benchmarks.quality_corpora import experiment_corpus
 from gmd.benchmarks.quality_params import NetParams, QualityParams
 from gmd.benchmarks.quality_stats import sign_test, wilson_interval
+from gmd.benchmarks.quality_training import labelled_grasps, network_inputs, training_target
 from gmd.schema.files import atomic_write_json
-from gmd.schema.loader import GraspImageDataset, grasp_targets
 from gmd.schema.reader import open_dataset
 from gmd.services.coordinator import run_job
 from gmd.services.raytasks import init_ray
@@ -169,36 +169,22 @@ def bench_quality_scenes(
 def train_detector(dataset, net: NetParams, image_size: int) -> tuple[Any, dict[str, Any]]:
     """A network trained on every image of ``dataset`` and its hybrid labels (the job's,
     positives painted with their calibrated quality), cropped by ``net.crop`` around the
-    objects' pixels (0: the whole image)."""
-    from gmd.benchmarks.grasp_net import (
-        crop_origin,
-        cropped,
-        network_input,
-        target_array,
-        train_network,
-    )
+    objects' pixels (0: the whole image), as the quality experiment trains its own."""
+    from gmd.benchmarks.grasp_net import train_network
 
-    images = GraspImageDataset(dataset, quality_column="quality")
-    inputs, targets, jaws, positives, with_positives = [], [], [], [], 0
-    for i in range(len(images)):
-        item = images[i]
-        depth, grasps = item["depth"], item["grasps"]
-        origin = crop_origin(depth, item["intrinsics"], item["extrinsics"], net.crop)
-        inputs.append(network_input(cropped(depth, origin, net.crop), net))
-        painted = target_array(grasp_targets(grasps, (image_size, image_size)), net)
-        targets.append(cropped(painted, origin, net.crop))
-        jaws.append(grasps.jaw)
-        positives.append(grasps.labels)
-        with_positives += bool(grasps.labels.any())
-    model, losses = train_network(np.stack(inputs), np.stack(targets), net)
-    labels = np.concatenate(positives)
+    inputs, origins = network_inputs(dataset, None, net)
+    grasps = labelled_grasps(dataset, None, None, "hybrid")
+    pairs = zip(grasps, origins, strict=True)
+    targets = np.stack([training_target(g, origin, image_size, net) for g, origin in pairs])
+    model, losses = train_network(inputs, targets, net)
+    labels = np.concatenate([g.labels for g in grasps])
     return model, {
         "images": len(inputs),
-        "images_with_positives": with_positives,
+        "images_with_positives": sum(bool(g.labels.any()) for g in grasps),
         "positive_share": float(labels.mean()) if len(labels) else 0.0,
         "loss_first_epoch": losses[0],
         "loss_last_epoch": losses[-1],
-        "jaw_px": float(np.median(np.concatenate(jaws))),
+        "jaw_px": float(np.median(np.concatenate([g.jaw for g in grasps]))),
     }
 
 

@@ -46,10 +46,10 @@ def one_run(
     # Every policy labels the same images, cropped alike: the crops are made once.
     inputs, origins = {}, {}
     for name in ("train", "test"):
-        inputs[name], origins[name] = _network_inputs(dataset, split[name], net_params)
+        inputs[name], origins[name] = network_inputs(dataset, split[name], net_params)
     labelled = {
         name: {
-            policy: _labelled_grasps(dataset, split[name], labellers[policy], policy)
+            policy: labelled_grasps(dataset, split[name], labellers[policy], policy)
             for policy in POLICIES
         }
         for name in ("train", "test")
@@ -62,7 +62,9 @@ def one_run(
     for policy in params.trained:
         grasps_of = labelled["train"][policy]
         pairs = zip(grasps_of, origins["train"], strict=True)
-        targets = np.stack([_target(grasps, origin, params) for grasps, origin in pairs])
+        targets = np.stack(
+            [training_target(g, origin, params.image_size, net_params) for g, origin in pairs]
+        )
         log(
             f"training on {policy} labels: {len(targets)} crops of {targets.shape[-1]} px, "
             f"{net_params.epochs} epochs"
@@ -118,8 +120,8 @@ def one_run(
     }
 
 
-def _network_inputs(
-    dataset, objects: list[str], net: NetParams
+def network_inputs(
+    dataset, objects: list[str] | None, net: NetParams
 ) -> tuple[np.ndarray, list[tuple[int, int]]]:
     """The objects' images as network inputs, cropped around the object, and each crop's
     origin (row, column) in the whole image."""
@@ -135,7 +137,9 @@ def _network_inputs(
     return np.stack(inputs), origins
 
 
-def _labelled_grasps(dataset, objects: list[str], labeller, policy: str) -> list[PlanarGrasps]:
+def labelled_grasps(
+    dataset, objects: list[str] | None, labeller, policy: str
+) -> list[PlanarGrasps]:
     """The objects' images' grasps (whole-image pixels) as one policy labels them, in the
     images' order. The two hybrid policies' positives carry the job's calibrated quality, a
     graded target; the single-metric rules' are 1."""
@@ -144,12 +148,14 @@ def _labelled_grasps(dataset, objects: list[str], labeller, policy: str) -> list
     return [images[i]["grasps"] for i in range(len(images))]
 
 
-def _target(grasps: PlanarGrasps, origin: tuple[int, int], params: QualityParams) -> np.ndarray:
+def training_target(
+    grasps: PlanarGrasps, origin: tuple[int, int], image_size: int, net: NetParams
+) -> np.ndarray:
     """One image's training target, painted on the whole image and then cropped."""
     from gmd.benchmarks.grasp_net import cropped, target_array
 
-    shape = (params.image_size, params.image_size)
-    return cropped(target_array(grasp_targets(grasps, shape), params.net), origin, params.net.crop)
+    shape = (image_size, image_size)
+    return cropped(target_array(grasp_targets(grasps, shape), net), origin, net.crop)
 
 
 def _uncropped(grasps: PlanarGrasps, origin: tuple[int, int]) -> PlanarGrasps:

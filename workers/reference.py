@@ -14,7 +14,6 @@ metrics computed among its neighbours, and the judge attempts it in the whole sc
 
 from __future__ import annotations
 
-import dataclasses
 import time
 import traceback
 from collections import Counter
@@ -22,7 +21,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import trimesh
 
 from gmd.evaluator.expert_set import POOL_STRATA, REFERENCE_ANNOTATOR
 from gmd.schema.conventions import wrap_angle
@@ -31,11 +29,10 @@ from gmd.workers.corpus import CorpusEntry
 from gmd.workers.judge import JudgeObject, JudgeParams
 from gmd.workers.judge_attempts import judge_grasps, judge_labels
 from gmd.workers.meshes import MeshRejected
-from gmd.workers.objects import ObjectMetrics, PreparedEntry, metrics_of, object_metrics, object_rng
+from gmd.workers.objects import ObjectMetrics, object_metrics, object_rng
 from gmd.workers.params import JobParams
 from gmd.workers.scene_draws import SceneDraw
-from gmd.workers.scene_pipeline import posed, prepare_scene
-from gmd.workers.scenes import settle_scene
+from gmd.workers.scene_pipeline import SceneObjectFailed, lay_out
 from gmd.workers.time_limits import StageTimes
 
 
@@ -130,41 +127,25 @@ def reference_scene(
     """
 
     def label() -> dict[str, Any]:
-        cache = Path(cache_dir) if cache_dir else None
-        sid, seed = draw.object_id, params.spec.seed
-        ready = prepare_scene(draw, params, cache, StageTimes())
-        prepared = [r.prepared for r in ready]
-        scene = settle_scene(draw.index, seed, list(draw.entries), prepared, params.gripper)
-        lying = [posed(p, t) for p, t in zip(prepared, scene.transforms, strict=True)]
-        obstacles = trimesh.util.concatenate([p.mesh for p in lying])
-        bodies = [(p.collision_path, p.mass, p.body_pose) for p in lying]
-        judged = [JudgeObject.from_mesh(p.mesh, p.mass, p.com) for p in prepared]
+        laid = lay_out(draw, params, Path(cache_dir) if cache_dir else None, StageTimes())
+        judged = [JudgeObject.from_mesh(p.mesh, p.mass, p.com) for p in laid.prepared]
+        transforms = laid.scene.transforms
         parts = []
         for k, entry in enumerate(draw.entries):
-            # Its own random draws in this scene (the same names a job's scene uses).
-            own = dataclasses.replace(entry, object_id=f"{sid}/{entry.object_id}")
-            others = [j for j in range(len(lying)) if j != k]
-            found = metrics_of(
-                own,
-                PreparedEntry(ready[k].content_hash, lying[k]),
-                params,
-                StageTimes(),
-                tuple(bodies[j] for j in others),
-                obstacles,
-            )
+            others = [j for j in range(len(judged)) if j != k]
             part = _judged_pool(
                 entry,
-                own.object_id,
-                found,
+                f"{draw.object_id}/{entry.object_id}",
+                laid.metrics(k, params, StageTimes()),
                 judged[k],
                 params,
                 pool_size,
                 cache_dir,
                 judge,
-                [(judged[j], scene.transforms[j]) for j in others],
-                scene.transforms[k],
+                [(judged[j], transforms[j]) for j in others],
+                transforms[k],
             )
-            part["columns"]["scene_id"] = [sid] * part["pool"]
+            part["columns"]["scene_id"] = [draw.object_id] * part["pool"]
             parts.append(part)
         return {
             "judge_seconds": sum(p["judge_seconds"] for p in parts),
@@ -187,17 +168,14 @@ def _guarded(item_id: str, label) -> dict[str, Any]:
         result.update(label())
     except MeshRejected as error:
         result.update(status="failed", error=str(error))
+    except SceneObjectFailed as failure:  # a scene's object, named
+        result.update(status="failed", error=f"{failure.entry.object_id}: {failure.reason}")
     except Exception as error:  # one item's failure must not cost the set
-        reason = getattr(error, "reason", None)  # a scene's object that failed, named
-        if reason is not None:
-            result.update(status="failed", error=f"{error.entry.object_id}: {reason}")
-        else:
-            last = traceback.extract_tb(error.__traceback__)[-1]
-            result.update(
-                status="failed",
-                error=f"{type(error).__name__}: {error} "
-                f"(at {Path(last.filename).name}:{last.lineno})",
-            )
+        last = traceback.extract_tb(error.__traceback__)[-1]
+        result.update(
+            status="failed",
+            error=f"{type(error).__name__}: {error} (at {Path(last.filename).name}:{last.lineno})",
+        )
     result["seconds"] = time.perf_counter() - started
     return result
 

@@ -15,6 +15,7 @@ import dataclasses
 import time
 from collections import Counter
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +28,13 @@ from gmd.schema.tables import ObjectRecord
 from gmd.workers.balance import balance
 from gmd.workers.corpus import CorpusEntry
 from gmd.workers.meshes import MeshRejected
-from gmd.workers.objects import PreparedEntry, metrics_of, object_rng, prepare_entry
+from gmd.workers.objects import (
+    ObjectMetrics,
+    PreparedEntry,
+    metrics_of,
+    object_rng,
+    prepare_entry,
+)
 from gmd.workers.params import JobParams
 from gmd.workers.physics import discard_worlds
 from gmd.workers.pipeline import failure_reason, label_grasps, object_record, project_kept
@@ -76,7 +83,7 @@ def process_scene(
     except ObjectTimeout as error:
         discard_worlds()
         result = _failed(draw, str(error))
-    except _ObjectFailed as failure:
+    except SceneObjectFailed as failure:
         result = _failed(draw, failure.reason, failure.entry)
     except Exception as error:  # a bug or a native failure must not cost the shard
         discard_worlds()
@@ -91,7 +98,9 @@ def process_scene(
     return dataclasses.replace(result, records=records)
 
 
-class _ObjectFailed(Exception):
+class SceneObjectFailed(Exception):
+    """An object of a scene that cannot be prepared: ``entry`` and its ``reason``."""
+
     def __init__(self, entry: CorpusEntry, reason: str):
         super().__init__(reason)
         self.entry, self.reason = entry, reason
@@ -119,7 +128,7 @@ def prepare_scene(
 
     Raises
     ------
-    _ObjectFailed
+    SceneObjectFailed
         naming the object whose mesh was rejected, and why
     """
     ready = []
@@ -128,7 +137,7 @@ def prepare_scene(
             try:
                 ready.append(prepare_entry(entry, params, cache_dir))
             except MeshRejected as error:
-                raise _ObjectFailed(entry, str(error)) from None
+                raise SceneObjectFailed(entry, str(error)) from None
     return ready
 
 
@@ -143,24 +152,80 @@ def posed(prepared: PreparedObject, transform: np.ndarray) -> PreparedObject:
     )
 
 
+@dataclass
+class LaidScene:
+    """A draw's objects prepared, dropped, settled and posed where they lie.
+
+    Attributes
+    ----------
+    ready : each object as prepared (alone at the table centre), in the draw's order
+    scene : the settled Scene, as recorded
+    lying : each prepared object moved to where it lies
+    """
+
+    draw: SceneDraw
+    ready: list[PreparedEntry]
+    scene: Scene
+    lying: list[PreparedObject]
+
+    @property
+    def prepared(self) -> list[PreparedObject]:
+        return [r.prepared for r in self.ready]
+
+    @cached_property
+    def obstacles(self) -> trimesh.Trimesh:
+        """Every object's mesh where it lies, as one (the clearance's obstacles)."""
+        return trimesh.util.concatenate([p.mesh for p in self.lying])
+
+    def metrics(self, k: int, params: JobParams, times: StageTimes) -> ObjectMetrics:
+        """Object ``k``'s candidates and metric store where it lies, among the others
+        (``metrics_of`` with its neighbours and the scene's obstacles); its random draws
+        are its own in this scene, apart from another's."""
+        entry = self.draw.entries[k]
+        own = dataclasses.replace(entry, object_id=f"{self.draw.object_id}/{entry.object_id}")
+        neighbours = tuple(
+            (p.collision_path, p.mass, p.body_pose) for j, p in enumerate(self.lying) if j != k
+        )
+        placed = PreparedEntry(self.ready[k].content_hash, self.lying[k])
+        return metrics_of(own, placed, params, times, neighbours, self.obstacles)
+
+
+def lay_out(
+    draw: SceneDraw, params: JobParams, cache_dir: Path | None, times: StageTimes
+) -> LaidScene:
+    """Prepare the draw's objects and settle them together (``settle_scene``): the scene a
+    job with ``params`` makes of ``draw``.
+
+    Raises
+    ------
+    SceneObjectFailed
+        naming the object whose mesh was rejected, and why
+    """
+    ready = prepare_scene(draw, params, cache_dir, times)
+    with times.stage("settle"):
+        scene = settle_scene(
+            draw.index,
+            params.spec.seed,
+            list(draw.entries),
+            [r.prepared for r in ready],
+            params.gripper,
+        )
+    lying = [posed(r.prepared, t) for r, t in zip(ready, scene.transforms, strict=True)]
+    return LaidScene(draw, ready, scene, lying)
+
+
 def _annotate_scene(
     draw: SceneDraw, params: JobParams, cache_dir: Path | None, decider: Decider
 ) -> SceneResult:
     times = StageTimes()
-    ready = prepare_scene(draw, params, cache_dir, times)
+    laid = lay_out(draw, params, cache_dir, times)
+    ready, scene, lying = laid.ready, laid.scene, laid.lying
     sid, seed = draw.object_id, params.spec.seed
-    with times.stage("settle"):
-        scene = settle_scene(
-            draw.index, seed, list(draw.entries), [r.prepared for r in ready], params.gripper
-        )
-    lying = [posed(r.prepared, t) for r, t in zip(ready, scene.transforms, strict=True)]
     with times.stage("render"):
         images = render_scene(
             [p.mesh for p in lying], object_rng(seed, f"{sid}\0views"), params.camera
         )
     shows = images.visible(MIN_VISIBLE_PIXELS).any(axis=0)
-    obstacles = trimesh.util.concatenate([p.mesh for p in lying])
-    bodies = [(p.collision_path, p.mass, p.body_pose) for p in lying]
     records, parts = [], []
     trials, computed = TrialCounts(), Counter()
     for k, entry in enumerate(draw.entries):
@@ -172,11 +237,7 @@ def _annotate_scene(
         if k >= len(shows) or not shows[k]:  # hidden under others or out of every view
             records.append(ObjectRecord(entry.object_id, entry.recorded_source, **scene_fields))
             continue
-        # Its own random draws (perturbations, fill-in) in this scene, apart from another's.
-        own = dataclasses.replace(entry, object_id=f"{sid}/{entry.object_id}")
-        neighbours = tuple(b for j, b in enumerate(bodies) if j != k)
-        placed = PreparedEntry(ready[k].content_hash, lying[k])
-        found = metrics_of(own, placed, params, times, neighbours, obstacles)
+        found = laid.metrics(k, params, times)
         with times.stage("labelling"):
             decided = among_neighbours(label_grasps(found.store, params, decider), found.store)
         times.groups.update(found.store.seconds)
